@@ -1,0 +1,1 @@
+"""edgenav: EdgeNav-QE (NF4 QLoRA backbone + entropy-gated early exit) for LAM-based navigation."""
