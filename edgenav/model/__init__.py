@@ -1,0 +1,1 @@
+"""The navigation LAM (OpenVLA-shaped), its exit heads and policies, variants and exports."""
