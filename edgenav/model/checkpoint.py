@@ -1,0 +1,64 @@
+"""Checkpoints as safetensors (no pickle code runs on load); ``.pt`` only via weights_only=True."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from edgenav.errors import EdgeNavError
+
+
+def save_checkpoint(model: nn.Module, path: str | Path, metadata: dict[str, str] | None = None):
+    """Write the state dict atomically (temp file + os.replace): a crash leaves the old file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    os.close(fd)
+    try:
+        save_file(state, tmp, metadata=metadata)
+        os.replace(tmp, path)
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+    return path
+
+
+def read_state(path: str | Path) -> dict[str, torch.Tensor]:
+    path = Path(path)
+    if not path.is_file():
+        raise EdgeNavError(f"checkpoint {path} does not exist")
+    try:
+        if path.suffix in (".pt", ".pth", ".bin"):
+            return torch.load(path, map_location="cpu", weights_only=True)
+        return load_file(path)
+    except (SafetensorError, RuntimeError, OSError, ValueError) as err:
+        raise EdgeNavError(f"checkpoint {path} is not a readable weights file: {err}") from None
+
+
+def load_checkpoint(model: nn.Module, path: str | Path) -> nn.Module:
+    """Load weights that match the model exactly: every key present with the same shape."""
+    state = read_state(path)
+    expected = model.state_dict()
+    missing = sorted(set(expected) - set(state))
+    unexpected = sorted(set(state) - set(expected))
+    if missing:
+        raise EdgeNavError(f"checkpoint {path} lacks {len(missing)} key(s), first {missing[0]!r}")
+    if unexpected:
+        raise EdgeNavError(
+            f"checkpoint {path} has {len(unexpected)} key(s) the config does not, "
+            f"first {unexpected[0]!r}"
+        )
+    for key, value in state.items():
+        if value.shape != expected[key].shape:
+            raise EdgeNavError(
+                f"checkpoint {path}: {key!r} has shape {list(value.shape)}, "
+                f"the config needs {list(expected[key].shape)}"
+            )
+    model.load_state_dict(state)
+    return model
