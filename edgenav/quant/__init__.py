@@ -1,0 +1,30 @@
+"""Quantization for EdgeNav-QE: NF4 (bitsandbytes) + LoRA (peft), INT8 w8a8, GPTQ 4-bit,
+and the ONNX rewrite that turns quantized linears into onnxruntime's quantized operators."""
+
+from edgenav.quant.lora import add_lora, lora_layers, merge_lora
+from edgenav.quant.nf4 import (
+    NF4_CODE,
+    NF4Weight,
+    nf4_linear,
+    nf4_module_bytes,
+    nf4_stored_bytes,
+    nf4_weight,
+    quantize_model_nf4,
+    replace_module,
+    select_linears,
+)
+
+__all__ = [
+    "NF4_CODE",
+    "NF4Weight",
+    "add_lora",
+    "lora_layers",
+    "merge_lora",
+    "nf4_linear",
+    "nf4_module_bytes",
+    "nf4_stored_bytes",
+    "nf4_weight",
+    "quantize_model_nf4",
+    "replace_module",
+    "select_linears",
+]
