@@ -115,8 +115,8 @@ class Raycaster:
 
     def _prepare_segments(self) -> None:
         g, h = self.geometry, self.camera.camera_height
-        self.a = g.segments[:, :2]
-        self.e = g.segments[:, 2:] - g.segments[:, :2]
+        self.ax, self.az = g.segments[:, 0].copy(), g.segments[:, 1].copy()
+        self.ex, self.ez = g.segments[:, 2] - self.ax, g.segments[:, 3] - self.az
         self.seg_ids = g.instance_ids
         # Band edges relative to the camera: a ray of slope v at depth t is at height h + v t.
         self.rel_lo = (g.bands[:, 0] - h).astype(np.float32)
@@ -141,25 +141,27 @@ class Raycaster:
         self.palette = self.palette.reshape(-1, 3)
 
     def _hits(self, x: float, z: float, yaw: float) -> tuple[np.ndarray, np.ndarray]:
-        """Planar depth [W, S'] of every column's ray on every segment in view (inf = miss)."""
-        f = np.array([-np.sin(yaw), -np.cos(yaw)])
-        r = np.array([np.cos(yaw), -np.sin(yaw)])
-        w = self.a - np.array([x, z])
+        """Planar depth [W, S'] of every column's ray on every segment in view (inf = miss).
+
+        Ray p + t (f + u r) meets segment a + s e where t = (w x e) / (d x e) and
+        s = (w x d) / (d x e), w = a - p; with d = f + u r every term is affine in u.
+        """
+        fx, fz, rx, rz = -np.sin(yaw), -np.cos(yaw), np.cos(yaw), -np.sin(yaw)
+        wx, wz, ex, ez = self.ax - x, self.az - z, self.ex, self.ez
         # Cull segments wholly behind the camera or wholly outside one side of the frustum.
-        ends = np.stack([w, w + self.e], axis=1)  # [S, 2, 2]
-        fwd, side = ends @ f, ends @ r
-        lim = self.tan_h * fwd
-        keep = ~((fwd <= 0).all(1) | (side < -lim).all(1) | (side > lim).all(1))
-        idx = np.flatnonzero(keep)
-        w, e = w[idx], self.e[idx]
-        cross = lambda p, q: p[..., 0] * q[..., 1] - p[..., 1] * q[..., 0]  # noqa: E731
-        den = cross(f, e)[None, :] + self.u[:, None] * cross(r, e)[None, :]
-        num_s = cross(w, f)[None, :] + self.u[:, None] * cross(w, r)[None, :]
+        f0, s0 = wx * fx + wz * fz, wx * rx + wz * rz
+        f1, s1 = f0 + self.ex * fx + self.ez * fz, s0 + self.ex * rx + self.ez * rz
+        l0, l1 = self.tan_h * f0, self.tan_h * f1
+        out = ((f0 <= 0) & (f1 <= 0)) | ((s0 < -l0) & (s1 < -l1)) | ((s0 > l0) & (s1 > l1))
+        idx = np.flatnonzero(~out)
+        wx, wz, ex, ez = wx[idx], wz[idx], ex[idx], ez[idx]
+        u = self.u[:, None]
+        den = (fx * ez - fz * ex) + u * (rx * ez - rz * ex)
         with np.errstate(divide="ignore", invalid="ignore"):
             inv = 1.0 / den
-            t = cross(w, e)[None, :] * inv
-            s = num_s * inv
-        t = np.where((t > 1e-6) & (s >= 0) & (s <= 1), t, np.inf)
+            t = (wx * ez - wz * ex) * inv
+            s = ((wx * fz - wz * fx) + u * (wx * rz - wz * rx)) * inv
+        t[~((t > 1e-6) & (s >= 0) & (s <= 1))] = np.inf
         return t, idx
 
     def _layers(self, t: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -239,8 +241,7 @@ class Raycaster:
             d = (d - cam.min_depth) / (cam.max_depth - cam.min_depth)
         return d.astype(np.float32)
 
-    def _shade(self, planar: np.ndarray, inst: np.ndarray) -> np.ndarray:
-        with np.errstate(invalid="ignore"):
-            level = np.minimum(planar * ((SHADE_LEVELS - 1) / SHADE_FAR_M), SHADE_LEVELS - 1)
-        level = np.nan_to_num(level, nan=SHADE_LEVELS - 1).astype(np.int32)
-        return self.palette[inst * SHADE_LEVELS + level]
+    def _shade(self, planar: np.ndarray, slot: np.ndarray) -> np.ndarray:
+        """One palette lookup per pixel: colour of the slot at the quantised distance."""
+        level = np.minimum(planar, SHADE_FAR_M) * ((SHADE_LEVELS - 1) / SHADE_FAR_M)
+        return np.take(self.palette, slot * SHADE_LEVELS + level.astype(np.int32), axis=0)
