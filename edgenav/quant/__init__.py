@@ -13,8 +13,15 @@ from edgenav.quant.nf4 import (
     replace_module,
     select_linears,
 )
+from edgenav.quant.onnx_ops import ONNX_SCHEMES, map_folded_weights, quantize_onnx_linears
+from edgenav.quant.views import dequantized_copy, quantized_weights
 
 __all__ = [
+    "ONNX_SCHEMES",
+    "dequantized_copy",
+    "map_folded_weights",
+    "quantize_onnx_linears",
+    "quantized_weights",
     "NF4_CODE",
     "NF4Weight",
     "add_lora",

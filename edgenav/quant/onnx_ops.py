@@ -1,0 +1,281 @@
+"""Rewrite an exported ONNX graph so quantized linears run as onnxruntime's quantized operators.
+
+The torch exporter emits a linear as Gemm(x, W, b) (transB=1), as MatMul(x, Transpose(W)) [+ Add],
+or, after constant folding, as MatMul(x, Wt) with a pre-transposed initializer. We find the
+MatMul/Gemm whose B operand is a given weight (initializer or declared graph input) and replace
+it by the scheme's operators (registry `ONNX_SCHEMES`):
+  nf4   -> com.microsoft.MatMulBnb4 (bitsandbytes bytes as they are, float absmax)
+  gptq4 -> com.microsoft.MatMulNBits (bits 4, low nibble first, scales + packed zero points)
+  w8a8  -> QuantizeLinear/DequantizeLinear around MatMul (static QDQ, the TensorRT form)
+  w8a8-dynamic -> DynamicQuantizeLinear + MatMulInteger (ORT's quantize_dynamic form)
+Weightless graphs get the same operators with the quantized tensors declared as graph inputs
+(shape + dtype, no data), matching how the weightless exporter declares float weights.
+LoRA adapters are not targets (their lora_A/lora_B MatMuls stay float, low rank).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
+
+import numpy as np
+import onnx
+import torch
+from onnx import helper, numpy_helper
+
+from edgenav.errors import EdgeNavError
+
+MS_DOMAIN = "com.microsoft"
+Spec = dict[str, tuple[np.dtype, tuple[int, ...]]]  # tensor suffix -> (dtype, shape)
+
+
+@dataclass(frozen=True)
+class OnnxScheme:
+    """How one quantization scheme appears in ONNX.
+
+    spec(N, K, act_dtype, attrs) -> declared tensors; arrays(weight, act_dtype) -> their data;
+    nodes(a, y, names, N, K, attrs) -> operator nodes computing y = a @ W^T.
+    """
+
+    spec: Callable[[int, int, np.dtype, dict], Spec]
+    arrays: Callable[[object, np.dtype], dict[str, np.ndarray]]
+    nodes: Callable[[str, str, dict[str, str], int, int, dict], list[onnx.NodeProto]]
+    attrs: Callable[[object | None, int, int], dict]  # scheme attributes, from weight or defaults
+
+
+ONNX_SCHEMES: dict[str, OnnxScheme] = {}
+
+
+def register_scheme(name: str, scheme: OnnxScheme) -> None:
+    ONNX_SCHEMES[name] = scheme
+
+
+# ----------------------------------------------------------------------------- NF4 (MatMulBnb4)
+def _bnb4_attrs(w, n, k):
+    return {"block_size": w.blocksize if w is not None else 64}
+
+
+def _bnb4_spec(n, k, dt, attrs):
+    bs = attrs["block_size"]
+    return {"B": (np.dtype(np.uint8), ((n * k + 1) // 2,)), "absmax": (dt, (-(-n * k // bs),))}
+
+
+def _bnb4_arrays(w, dt):
+    return {"B": w.packed.numpy(), "absmax": w.absmax.numpy().astype(dt)}
+
+
+def _bnb4_nodes(a, y, names, n, k, attrs):
+    return [
+        helper.make_node(
+            "MatMulBnb4",
+            [a, names["B"], names["absmax"]],
+            [y],
+            name=f"{y}_MatMulBnb4",
+            domain=MS_DOMAIN,
+            K=k,
+            N=n,
+            block_size=attrs["block_size"],
+            quant_type=1,  # 1 = NF4 (0 = FP4)
+        )
+    ]
+
+
+register_scheme("nf4", OnnxScheme(_bnb4_spec, _bnb4_arrays, _bnb4_nodes, _bnb4_attrs))
+
+
+# ----------------------------------------------------------------------------- graph rewrite
+@dataclass
+class _Site:
+    """One linear in the graph: node computing y = a @ W^T (+ bias), W given by name."""
+
+    node: onnx.NodeProto
+    a: str
+    weight: str
+    w_is_nk: bool  # True: the named tensor is [N, K] (torch layout); False: [K, N]
+    bias: str | None
+    transpose: onnx.NodeProto | None
+
+
+def _find_sites(graph: onnx.GraphProto, names: set[str]) -> list[_Site]:
+    producer = {o: n for n in graph.node for o in n.output}
+    sites = []
+    for node in graph.node:
+        if node.op_type == "Gemm" and node.input[1] in names:
+            at = {a.name: helper.get_attribute_value(a) for a in node.attribute}
+            if at.get("transA", 0) or at.get("alpha", 1.0) != 1.0 or at.get("beta", 1.0) != 1.0:
+                raise EdgeNavError(f"quantize_onnx_linears: Gemm {node.name} has unsupported attrs")
+            bias = node.input[2] if len(node.input) > 2 and node.input[2] else None
+            sites.append(
+                _Site(node, node.input[0], node.input[1], bool(at.get("transB")), bias, None)
+            )
+        elif node.op_type == "MatMul":
+            b = node.input[1]
+            if b in names:
+                sites.append(_Site(node, node.input[0], b, False, None, None))
+                continue
+            t = producer.get(b)
+            if t is not None and t.op_type == "Transpose" and t.input[0] in names:
+                perm = [helper.get_attribute_value(a) for a in t.attribute if a.name == "perm"]
+                if perm and list(perm[0]) != [1, 0]:
+                    continue
+                sites.append(_Site(node, node.input[0], t.input[0], True, None, t))
+    return sites
+
+
+def _declared(graph: onnx.GraphProto) -> dict[str, tuple[np.dtype, tuple]]:
+    """name -> (dtype, shape) of initializers and graph inputs (weightless weights)."""
+    out = {}
+    for vi in graph.input:
+        tt = vi.type.tensor_type
+        shape = tuple(d.dim_value if d.HasField("dim_value") else None for d in tt.shape.dim)
+        out[vi.name] = (helper.tensor_dtype_to_np_dtype(tt.elem_type), shape)
+    for init in graph.initializer:
+        out[init.name] = (helper.tensor_dtype_to_np_dtype(init.data_type), tuple(init.dims))
+    return out
+
+
+def _select_names(declared, weights, targets, skip) -> set[str]:
+    if weights is not None:
+        missing = sorted(set(weights) - set(declared))
+        if missing:
+            raise EdgeNavError(f"quantize_onnx_linears: weights {missing[:3]} not in the graph")
+        return set(weights)
+    chosen = set()
+    for name, (_, shape) in declared.items():
+        if len(shape) != 2 or not name.endswith(".weight"):
+            continue
+        leaf = name[: -len(".weight")].removesuffix(".base_layer").rsplit(".", 1)[-1]
+        path = name[: -len(".weight")]
+        if targets is not None and leaf not in targets:
+            continue
+        if leaf in skip or any(path == s or path.startswith(s + ".") for s in skip):
+            continue
+        chosen.add(name)
+    return chosen
+
+
+def quantize_onnx_linears(
+    model: onnx.ModelProto,
+    weights: Mapping[str, object] | None = None,
+    *,
+    scheme: str | None = None,
+    targets: Iterable[str] | None = None,
+    skip: Iterable[str] = (),
+    weightless: bool = False,
+) -> onnx.ModelProto:
+    """Return a copy of `model` whose selected linears use `scheme`'s quantized operators.
+
+    weights: graph tensor name (e.g. "layers.0.self_attn.q_proj.weight") -> quantized weight
+        (NF4Weight, GPTQWeight, Int8Weight); each carries its own scheme. Required unless
+        `weightless`, in which case linears are picked by `targets` (leaf module names, None = all
+        2-D "*.weight" tensors) minus `skip`, and quantized tensors are declared without data.
+    """
+    if weightless == (weights is not None):
+        raise EdgeNavError("quantize_onnx_linears: give weights, or weightless=True, not both")
+    if weightless and scheme not in ONNX_SCHEMES:
+        raise EdgeNavError(
+            f"quantize_onnx_linears: unknown scheme {scheme!r} ({list(ONNX_SCHEMES)})"
+        )
+    model = onnx.ModelProto.FromString(model.SerializeToString())
+    graph = model.graph
+    declared = _declared(graph)
+    names = _select_names(declared, weights, None if targets is None else set(targets), set(skip))
+    sites = _find_sites(graph, names)
+    done = {s.weight for s in sites}
+    if weights is not None and set(weights) - done:
+        left = sorted(set(weights) - done)[:3]
+        raise EdgeNavError(f"quantize_onnx_linears: no MatMul/Gemm uses weights {left}")
+    replaced, dropped = {}, set()
+    for site in sites:
+        w = None if weights is None else weights[site.weight]
+        sname = scheme if w is None else w.scheme
+        if sname not in ONNX_SCHEMES:
+            raise EdgeNavError(f"quantize_onnx_linears: no ONNX form for scheme {sname!r}")
+        new_nodes = _rewrite_site(graph, site, w, ONNX_SCHEMES[sname], declared, weightless)
+        replaced[id(site.node)] = new_nodes
+        if site.transpose is not None:
+            dropped.add(id(site.transpose))
+    nodes = []
+    for node in graph.node:
+        if id(node) in dropped:
+            continue
+        nodes.extend(replaced.get(id(node), [node]))
+    del graph.node[:]
+    graph.node.extend(nodes)
+    _drop_unused(graph)
+    if not any(op.domain == MS_DOMAIN for op in model.opset_import):
+        model.opset_import.append(helper.make_opsetid(MS_DOMAIN, 1))
+    return model
+
+
+def _rewrite_site(graph, site: _Site, w, sch: OnnxScheme, declared, weightless):
+    dt, shape = declared[site.weight]
+    n, k = shape if site.w_is_nk else shape[::-1]
+    if w is not None and tuple(w.shape) != (n, k):
+        raise EdgeNavError(f"quantize_onnx_linears: {site.weight} is {n}x{k} in the graph, "
+                           f"quantized weight is {tuple(w.shape)}")  # fmt: skip
+    attrs = sch.attrs(w, n, k)
+    spec = sch.spec(n, k, dt, attrs)
+    tnames = {s: f"{site.weight}.{s}" for s in spec}
+    if weightless:
+        for s, (sdt, sshape) in spec.items():
+            elem = helper.np_dtype_to_tensor_dtype(sdt)
+            graph.input.append(helper.make_tensor_value_info(tnames[s], elem, list(sshape)))
+    else:
+        for s, arr in sch.arrays(w, dt).items():
+            if (arr.dtype, arr.shape) != spec[s]:
+                raise EdgeNavError(f"quantize_onnx_linears: {tnames[s]} has {arr.dtype}{arr.shape}"
+                                   f", expected {spec[s]}")  # fmt: skip
+            graph.initializer.append(numpy_helper.from_array(arr, tnames[s]))
+    y = site.node.output[0]
+    mm_out = f"{y}_nobias" if site.bias else y
+    nodes = sch.nodes(site.a, mm_out, tnames, n, k, attrs)
+    if site.bias:
+        nodes.append(helper.make_node("Add", [mm_out, site.bias], [y], name=f"{y}_bias"))
+    return nodes
+
+
+def _drop_unused(graph: onnx.GraphProto) -> None:
+    """Remove initializers, inputs and value_infos nothing reads or produces any more."""
+    used = {i for n in graph.node for i in n.input} | {o.name for o in graph.output}
+    produced = {o for n in graph.node for o in n.output}
+    keep_init = [t for t in graph.initializer if t.name in used]
+    del graph.initializer[:]
+    graph.initializer.extend(keep_init)
+    keep_in = [v for v in graph.input if v.name in used]
+    del graph.input[:]
+    graph.input.extend(keep_in)
+    keep_vi = [v for v in graph.value_info if v.name in used or v.name in produced]
+    del graph.value_info[:]
+    graph.value_info.extend(keep_vi)
+
+
+def _digest(arr: np.ndarray) -> str:
+    return hashlib.sha1(np.ascontiguousarray(arr, dtype=np.float32).tobytes()).hexdigest()
+
+
+def map_folded_weights(
+    model: onnx.ModelProto, float_weights: Mapping[str, torch.Tensor]
+) -> dict[str, str]:
+    """Map constant-folded initializer names (e.g. "val_0" = W^T) back to torch weight names.
+
+    An optimizing exporter may pre-transpose a weight and lose its name; the folded tensor is
+    bit-identical to W^T, so we match by content hash.
+    """
+    index = {}
+    for name, w in float_weights.items():
+        if w.dim() == 2:
+            a = w.detach().cpu().float().numpy()
+            index[_digest(a.T)] = name  # a MatMul B operand is [K, N] = W^T
+    found = {}
+    for init in model.graph.initializer:
+        if len(init.dims) != 2 or init.name in float_weights:
+            continue
+        arr = numpy_helper.to_array(init)
+        hit = index.get(
+            hashlib.sha1(np.ascontiguousarray(arr.astype(np.float32)).tobytes()).hexdigest()
+        )
+        if hit is not None:
+            found[init.name] = hit
+    return found

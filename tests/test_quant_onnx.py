@@ -1,0 +1,147 @@
+"""ONNX rewrite: quantized linears become onnxruntime's quantized operators and match torch."""
+
+import warnings
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+import torch
+from torch import nn
+
+from edgenav.errors import EdgeNavError
+from edgenav.quant import (
+    add_lora,
+    dequantized_copy,
+    map_folded_weights,
+    quantize_model_nf4,
+    quantize_onnx_linears,
+    quantized_weights,
+)
+
+
+class ToyBlock(nn.Module):
+    """Llama-shaped linears (HF names, a biased one) in a cheap residual block."""
+
+    def __init__(self, d: int = 128, ff: int = 384):
+        super().__init__()
+        for name in ("q_proj", "k_proj", "v_proj", "o_proj"):
+            setattr(self, name, nn.Linear(d, d, bias=name == "q_proj"))
+        self.gate_proj, self.up_proj = nn.Linear(d, ff, bias=False), nn.Linear(d, ff, bias=False)
+        self.down_proj = nn.Linear(ff, d, bias=False)
+
+    def forward(self, x):
+        x = x + self.o_proj(self.v_proj(x) * torch.sigmoid(self.q_proj(x) + self.k_proj(x)))
+        return x + self.down_proj(nn.functional.silu(self.gate_proj(x)) * self.up_proj(x))
+
+
+def toy(seed=0, device="cpu"):
+    torch.manual_seed(seed)
+    return ToyBlock().to(device).eval()
+
+
+def export(model, x, optimize=False) -> onnx.ModelProto:
+    with warnings.catch_warnings(), torch.no_grad():
+        warnings.simplefilter("ignore")
+        return torch.onnx.export(model, (x,), dynamo=True, optimize=optimize).model_proto
+
+
+def run_ort(model: onnx.ModelProto, feeds: dict) -> np.ndarray:
+    sess = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
+    return sess.run(None, feeds)[0]
+
+
+def op_types(model):
+    return [n.op_type for n in model.graph.node]
+
+
+def rel_err(a, b):
+    return float(np.abs(a - b).max() / np.abs(b).max())
+
+
+@pytest.mark.parametrize("shape", [(6, 128), (2, 5, 128)])  # Gemm / Transpose+MatMul patterns
+def test_nf4_matmulbnb4_matches_bitsandbytes(shape):
+    model = quantize_model_nf4(toy())
+    x = torch.randn(*shape)
+    with torch.no_grad():
+        ref = model(x).numpy()
+    graph = quantize_onnx_linears(export(dequantized_copy(model), x), quantized_weights(model))
+    onnx.checker.check_model(graph)
+    ops = op_types(graph)
+    assert ops.count("MatMulBnb4") == 7 and "Gemm" not in ops and "Transpose" not in ops
+    assert not [t for t in graph.graph.initializer if t.data_type == onnx.TensorProto.FLOAT
+                and len(t.dims) == 2]  # fmt: skip
+    out = run_ort(graph, {"x": x.numpy()})
+    assert rel_err(out, ref) < 2e-5
+
+
+def test_nf4_lora_kept_as_low_rank_matmuls():
+    model = add_lora(quantize_model_nf4(toy()), r=8, alpha=16)
+    torch.manual_seed(5)
+    for name, p in model.named_parameters():
+        if "lora_B" in name:
+            nn.init.normal_(p, std=0.05)
+    x = torch.randn(2, 5, 128)
+    with torch.no_grad():
+        ref = model(x).numpy()
+    weights = quantized_weights(model)
+    assert "q_proj.base_layer.weight" in weights
+    graph = quantize_onnx_linears(export(dequantized_copy(model), x), weights)
+    ops = op_types(graph)
+    assert ops.count("MatMulBnb4") == 7 and ops.count("MatMul") == 4  # lora_A, lora_B on q, v
+    assert rel_err(run_ort(graph, {"x": x.numpy()}), ref) < 2e-5
+
+
+def test_folded_transposed_initializers():
+    model = quantize_model_nf4(toy())
+    flat = dequantized_copy(model)
+    x = torch.randn(2, 5, 128)
+    graph = export(flat, x, optimize=True)  # constant-folds Transpose(W) into "val_*"
+    names = map_folded_weights(graph, dict(flat.named_parameters()))
+    assert len(names) == 7 and all(k not in dict(flat.named_parameters()) for k in names)
+    qw = quantized_weights(model)
+    graph = quantize_onnx_linears(graph, {k: qw[v] for k, v in names.items()})
+    assert op_types(graph).count("MatMulBnb4") == 7
+    with torch.no_grad():
+        ref = model(x).numpy()
+    assert rel_err(run_ort(graph, {"x": x.numpy()}), ref) < 2e-5
+
+
+def test_weightless_graph_same_operators_and_runs(tmp_path):
+    x = torch.randn(2, 5, 128, device="meta")
+    exported = torch.onnx.export(toy(device="meta"), (x,), dynamo=True, optimize=False)
+    exported.save(tmp_path / "w.onnx", include_initializers=False, keep_initializers_as_inputs=True)
+    graph = onnx.load(tmp_path / "w.onnx")
+    assert not graph.graph.initializer
+    q = quantize_onnx_linears(graph, weightless=True, scheme="nf4", skip=("down_proj",))
+    ops = op_types(q)
+    assert ops.count("MatMulBnb4") == 6 and ops.count("MatMul") == 1
+    decl = {v.name: v for v in q.graph.input}
+    b = decl["q_proj.weight.B"].type.tensor_type
+    assert b.elem_type == onnx.TensorProto.UINT8 and [d.dim_value for d in b.shape.dim] == [8192]
+    assert [d.dim_value for d in decl["up_proj.weight.absmax"].type.tensor_type.shape.dim] == [768]
+    # The declared inputs are enough to run it: feed random bytes and scales.
+    rng = np.random.default_rng(0)
+    feeds = {}
+    for v in q.graph.input:
+        tt = v.type.tensor_type
+        dims = [d.dim_value for d in tt.shape.dim]
+        dt = onnx.helper.tensor_dtype_to_np_dtype(tt.elem_type)
+        feeds[v.name] = (rng.integers(0, 255, dims) if dt == np.uint8 else rng.random(dims)).astype(
+            dt
+        )
+    assert np.isfinite(run_ort(q, feeds)).all()
+
+
+def test_bad_requests_are_errors():
+    model = quantize_model_nf4(toy())
+    x = torch.randn(3, 128)
+    graph = export(dequantized_copy(model), x)
+    with pytest.raises(EdgeNavError, match="not in the graph"):
+        quantize_onnx_linears(graph, {"nope.weight": quantized_weights(model)["q_proj.weight"]})
+    with pytest.raises(EdgeNavError, match="is 128x384 in the graph"):
+        quantize_onnx_linears(
+            graph, {"down_proj.weight": quantized_weights(model)["q_proj.weight"]}
+        )
+    with pytest.raises(EdgeNavError, match="unknown scheme"):
+        quantize_onnx_linears(graph, weightless=True, scheme="int3")
