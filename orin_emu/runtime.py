@@ -1,0 +1,117 @@
+"""Inference runtimes as the CPU sees them: what a launch costs, how work reaches the GPU, syncs.
+
+The GPU side of a kernel (its time, its GPU-side launch latency) is the hardware model's job
+(``KernelTable``); this module prices the *host* side, which is where runtimes differ most:
+TensorRT and MLC enqueue a whole prebuilt segment at once, while eager PyTorch walks Python and
+the dispatcher for every op, so a slow or busy CPU can starve the GPU.
+
+All CPU costs are for one Cortex-A78AE core at ``REF_CPU_MHZ`` (the fastest clock any Orin
+profile runs its CPU at) and scale inversely with the power mode's CPU clock. No per-launch cost
+is published for Orin; each value below is an assumption with its reasoning written next to it.
+Parameters that the end-to-end calibration points do pin are fitted (``data/runtime_fit.json``,
+written by ``orin_emu.calibrate_runtime``) and override the assumed defaults at load time.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, replace
+from functools import cache
+from importlib import resources
+
+from orin_emu.errors import EmuError
+from orin_emu.profile import PowerMode
+
+# A78AE max clock of AGX Orin MAXN (nvpmodel: 12 cores @ 2201.6 MHz; orin.md). Per-op host
+# costs below are stated at this clock.
+REF_CPU_MHZ = 2201.6
+
+FIT_FILE = "runtime_fit.json"
+
+
+@dataclass(frozen=True)
+class Runtime:
+    """Host-side behaviour of one inference runtime (times in microseconds at REF_CPU_MHZ)."""
+
+    name: str
+    launch_us: float  # CPU time of one kernel launch (driver call) by this runtime
+    dispatch_us: float  # extra per-op framework time before the launch (Python, dispatcher)
+    segment_us: float  # fixed CPU cost of enqueueing one segment (engine/VM function call)
+    whole_segment: bool  # True: the GPU sees a segment's kernels only once all are enqueued
+    sync_us: float  # CPU cost of a device-to-host copy + stream sync of a few bytes
+    gpu_gap_us: float = 0.0  # GPU idle between dependent kernels beyond the HW launch latency
+    token_us: float = 0.0  # host work per decoded token (sampling, stop check, detokenise)
+    source: str = ""
+
+    def unit_cpu_us(self, n_kernels: int) -> float:
+        """CPU time to enqueue ``n_kernels`` kernels as one unit (one segment or one op)."""
+        per_kernel = self.launch_us + self.dispatch_us
+        return self.segment_us + n_kernels * per_kernel
+
+
+# Assumed host costs. Sources / reasoning:
+# - cudaLaunchKernel costs ~2-3 us of CPU on a desktop x86 core (NVIDIA CUDA best-practices
+#   guide quotes "a few microseconds"); an A78AE at 2.2 GHz has roughly half the single-thread
+#   performance of a current desktop core (assumption), so ~5 us per launch.
+# - TensorRT enqueueV3 walks the engine's layers and launches each kernel itself: launch_us plus
+#   a small per-engine call (assumption 20 us: context setup, binding checks).
+# - PyTorch eager: per-op Python + dispatcher overhead is ~10 us on desktop x86 (the commonly
+#   measured figure for small ops in PyTorch's own overhead benchmarks); ~2x on an A78AE: 20 us.
+# - MLC (TVM relax VM): a packed-function call per kernel, lighter than PyTorch's dispatcher
+#   (assumption 2 us over the launch) and one VM function call per segment (assumption 10 us).
+# - A device-to-host sync of a few bytes: cudaMemcpyAsync + cudaStreamSynchronize round trip;
+#   ~10 us on x86 (assumption), ~20 us on the A78AE.
+_DEFAULTS: dict[str, Runtime] = {
+    "tensorrt": Runtime(
+        name="tensorrt",
+        launch_us=5.0,
+        dispatch_us=0.0,
+        segment_us=20.0,
+        whole_segment=True,
+        sync_us=20.0,
+        source="assumed: CUDA launch ~2.5 us x86 -> 5 us A78AE; enqueueV3 call 20 us",
+    ),
+    "torch-eager": Runtime(
+        name="torch-eager",
+        launch_us=5.0,
+        dispatch_us=20.0,
+        segment_us=0.0,
+        whole_segment=False,
+        sync_us=20.0,
+        source="assumed: eager per-op overhead ~10 us x86 -> 20 us A78AE, plus the launch",
+    ),
+    "mlc": Runtime(
+        name="mlc",
+        launch_us=5.0,
+        dispatch_us=2.0,
+        segment_us=10.0,
+        whole_segment=True,
+        sync_us=20.0,
+        source="assumed: TVM packed call 2 us + launch; gpu_gap_us, token_us fitted",
+    ),
+}
+
+RUNTIMES: tuple[str, ...] = tuple(_DEFAULTS)
+
+
+@cache
+def _fitted() -> dict[str, dict[str, float]]:
+    """Fitted runtime parameters by runtime name (empty if the package ships no fit)."""
+    path = resources.files("orin_emu") / "data" / FIT_FILE
+    if not path.is_file():
+        return {}
+    data = json.loads(path.read_text())
+    return {name: dict(entry["params"]) for name, entry in data.get("runtimes", {}).items()}
+
+
+def get_runtime(name: str, *, fitted: bool = True) -> Runtime:
+    """The named runtime, with its fitted parameters applied unless ``fitted=False``."""
+    if name not in _DEFAULTS:
+        raise EmuError(f"unknown runtime {name!r}; choose one of {', '.join(RUNTIMES)}")
+    runtime = _DEFAULTS[name]
+    return replace(runtime, **_fitted().get(name, {})) if fitted else runtime
+
+
+def cpu_scale(mode: PowerMode) -> float:
+    """Multiplier on host times for the mode's CPU clock (slower clock, longer launches)."""
+    return REF_CPU_MHZ / mode.cpu_max_mhz

@@ -1,0 +1,346 @@
+"""Workloads: which segment passes one emulated step runs, in which order, and where it syncs.
+
+A step is a sequence of *chunks*; each chunk is a run of segment passes that ends in a
+device-to-host sync (an exit decision, a sampled token, the final action). Variable depth is a
+choice of *route* per step: route ``i`` runs the chunks up to exit ``i`` (the last route is
+full depth). The simulator prices chunks, not kernels, which is what makes it fast.
+
+Host-side work per chunk (``host_us``, at the runtime module's reference A78AE clock):
+- nav-step / vla-actions: resize + normalise one 224x224 RGB frame and tokenise a short prompt:
+  assumed 1000 us (PIL resize + numpy normalisation of 150k pixels on one A78AE core).
+- token decoding: the runtime's ``token_us`` (sampling, stop check) per generated token.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from orin_emu.errors import EmuError
+
+FRAME_PREPROCESS_US = 1000.0  # assumption, see module docstring
+DEFAULT_PROMPT_TOKENS = 24  # a short navigation instruction (OpenVLA's prompt template + task)
+
+
+@dataclass(frozen=True)
+class Pass:
+    """One run of one segment instance with bound symbolic dims."""
+
+    segment: str
+    seq: int
+    past: int = 0
+    layer: int | None = None  # decoder layer this instance stands for (1-based)
+
+
+@dataclass(frozen=True)
+class Chunk:
+    """Segment passes enqueued back to back, then one device-to-host sync."""
+
+    name: str
+    passes: tuple[Pass, ...]
+    host_us: float = 0.0  # CPU work before the first launch
+    prefill_tokens: int = 0  # prompt tokens this chunk processes (for prefill rate)
+    decode_tokens: int = 0  # tokens this chunk generates by decoding (for decode rate)
+
+
+@dataclass(frozen=True)
+class StepPlan:
+    """The chunks of a workload and, per step, which route (prefix of chunks) it takes."""
+
+    workload: str
+    chunks: tuple[Chunk, ...]
+    routes: tuple[tuple[int, ...], ...]  # route -> chunk indices, in order
+    route_layers: tuple[int, ...]  # exit layer of each route (num_layers for full depth)
+    step_routes: np.ndarray  # [steps] route index per step
+    exit_layers: tuple[int, ...] = ()
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def steps(self) -> int:
+        return int(self.step_routes.shape[0])
+
+
+@dataclass(frozen=True)
+class WorkloadOptions:
+    """What the CLI passes down (already range-checked by :func:`check_options`)."""
+
+    steps: int = 100
+    prompt_tokens: int | None = None
+    new_tokens: int | None = None
+    exit_layers: tuple[int, ...] = ()
+    exit_probs: tuple[float, ...] = ()
+    depth_trace: str | None = None
+    seed: int = 0
+
+
+def _segments_by_role(model, role: str) -> list[dict]:
+    return [s for s in model.segments if s.get("role") == role]
+
+
+def _one(model, role: str) -> dict:
+    found = _segments_by_role(model, role)
+    if not found:
+        names = ", ".join(sorted({s.get("role", "?") for s in model.segments}))
+        raise EmuError(
+            f"model {model.manifest.get('model', '?')!r} has no {role!r} segment "
+            f"(roles present: {names})"
+        )
+    return found[0]
+
+
+def _decoder_for(model, layer: int) -> str:
+    for seg in _segments_by_role(model, "decoder"):
+        if layer in seg.get("layers", ()):
+            return seg["name"]
+    raise EmuError(f"no decoder segment covers layer {layer} of {model.num_layers}")
+
+
+def _layers(model, first: int, last: int, seq: int, past: int) -> tuple[Pass, ...]:
+    """Decoder passes for layers first..last (1-based, inclusive)."""
+    return tuple(Pass(_decoder_for(model, i), seq, past, i) for i in range(first, last + 1))
+
+
+def _exit_head(model, layer: int) -> str:
+    for seg in _segments_by_role(model, "exit_head"):
+        if int(seg.get("after_layer", -1)) == layer:
+            return seg["name"]
+    have = sorted(int(s.get("after_layer", -1)) for s in _segments_by_role(model, "exit_head"))
+    raise EmuError(
+        f"model {model.manifest.get('model', '?')!r} has no exit head after layer "
+        f"{layer} (exit heads after layers: {have or 'none'})"
+    )
+
+
+def _tokens(model, key: str, default: int) -> int:
+    return int(model.manifest.get("tokens", {}).get(key, default))
+
+
+def read_depth_trace(path: str | Path, num_layers: int) -> np.ndarray:
+    """Exit layer per step, one integer per line (blank lines and # comments ignored)."""
+    path = Path(path)
+    try:
+        lines = path.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as err:
+        raise EmuError(f"cannot read depth trace {path}: {err}") from None
+    values = []
+    for lineno, raw in enumerate(lines, 1):
+        text = raw.split("#", 1)[0].strip()
+        if not text:
+            continue
+        try:
+            layer = int(text)
+        except ValueError:
+            raise EmuError(
+                f"{path}:{lineno}: expected one exit layer (integer), got {text!r}"
+            ) from None
+        if not 1 <= layer <= num_layers:
+            raise EmuError(f"{path}:{lineno}: exit layer {layer} outside 1..{num_layers}")
+        values.append(layer)
+    if not values:
+        raise EmuError(f"{path}: depth trace has no steps")
+    return np.asarray(values, dtype=np.int64)
+
+
+def _routes_for_depths(
+    depths: np.ndarray, exit_layers: Sequence[int], num_layers: int, where: str
+) -> np.ndarray:
+    """Map exit layers per step to route indices (len(exit_layers) is full depth)."""
+    lookup = {layer: i for i, layer in enumerate(exit_layers)} | {num_layers: len(exit_layers)}
+    bad = sorted({int(d) for d in depths} - set(lookup))
+    if bad:
+        raise EmuError(
+            f"{where}: exit layer(s) {bad} are not exits {list(exit_layers)} "
+            f"nor full depth {num_layers}"
+        )
+    return np.fromiter((lookup[int(d)] for d in depths), dtype=np.int64, count=len(depths))
+
+
+def _nav_routes(model, opts: WorkloadOptions) -> tuple[tuple[int, ...], np.ndarray]:
+    """Exit layers and per-step route indices from --exit-probs or --depth-trace."""
+    num_layers = model.num_layers
+    if opts.depth_trace:
+        depths = read_depth_trace(opts.depth_trace, num_layers)
+        exits = tuple(opts.exit_layers) or tuple(
+            sorted({int(d) for d in depths if d < num_layers} | set(model.exit_layers))
+        )
+        reps = -(-opts.steps // len(depths))  # repeat the trace in order when --steps is longer
+        depths = np.tile(depths, reps)[: opts.steps]
+        return exits, _routes_for_depths(depths, exits, num_layers, opts.depth_trace)
+    exits = tuple(opts.exit_layers)
+    probs = np.asarray(opts.exit_probs, dtype=np.float64)
+    full = 1.0 - probs.sum()
+    rng = np.random.default_rng([opts.seed, 1])  # its own stream: depth draws don't move noise
+    routes = rng.choice(len(exits) + 1, size=opts.steps, p=np.append(probs, max(full, 0.0)))
+    return exits, routes.astype(np.int64)
+
+
+def _frame_passes(model, vision: int, prompt: int) -> tuple[Pass, ...]:
+    """One camera frame through the vision encoder and the prompt through the embedding."""
+    return (Pass(_one(model, "vision")["name"], vision), Pass(_one(model, "embed")["name"], prompt))
+
+
+def _prefix_routes(n_chunks: int) -> tuple[tuple[int, ...], ...]:
+    return tuple(tuple(range(i + 1)) for i in range(n_chunks))
+
+
+def nav_step(model, opts: WorkloadOptions, token_us: float = 0.0) -> StepPlan:
+    """One frame -> vision -> prefill up to the exit layer -> the exit heads passed -> action."""
+    del token_us  # one action from a head, no token decoding
+    exits, step_routes = _nav_routes(model, opts)
+    vision = _tokens(model, "vision", 0)
+    prompt = opts.prompt_tokens or _tokens(model, "prompt", DEFAULT_PROMPT_TOKENS)
+    seq = vision + prompt
+    bounds = (0, *exits, model.num_layers)
+    chunks = []
+    for i, (lo, hi) in enumerate(zip(bounds[:-1], bounds[1:], strict=True)):
+        head = (
+            Pass(_exit_head(model, hi), 1)
+            if hi < model.num_layers
+            else Pass(_one(model, "final_head")["name"], 1)
+        )
+        first = _frame_passes(model, vision, prompt) if i == 0 else ()
+        chunks.append(
+            Chunk(
+                name=f"layers {lo + 1}-{hi}" + (" + exit" if hi < model.num_layers else " + head"),
+                passes=(*first, *_layers(model, lo + 1, hi, seq, 0), head),
+                host_us=FRAME_PREPROCESS_US if i == 0 else 0.0,
+                prefill_tokens=0,
+            )
+        )
+    return StepPlan(
+        "nav-step",
+        tuple(chunks),
+        _prefix_routes(len(chunks)),
+        (*exits, model.num_layers),
+        step_routes,
+        exits,
+        {"seq": seq, "prompt": prompt},
+    )
+
+
+def _decode_chunks(model, context: int, new_tokens: int, token_us: float) -> list[Chunk]:
+    """Tokens 2..new_tokens, one chunk each (token 1 comes from the prefill's logits)."""
+    embed, head = _one(model, "embed")["name"], _one(model, "lm_head")["name"]
+    chunks = []
+    for t in range(1, new_tokens):
+        past = context + t - 1
+        chunks.append(
+            Chunk(
+                name=f"decode {t + 1}",
+                passes=(
+                    Pass(embed, 1, past),
+                    *_layers(model, 1, model.num_layers, 1, past),
+                    Pass(head, 1, past),
+                ),
+                host_us=token_us,
+                decode_tokens=1,
+            )
+        )
+    return chunks
+
+
+def _single_route(plan_chunks: list[Chunk], name: str, model, opts: WorkloadOptions, meta: dict):
+    if opts.exit_layers or opts.exit_probs or opts.depth_trace:
+        raise EmuError(f"--exit-layers/--exit-probs/--depth-trace apply to nav-step, not {name}")
+    routes = (tuple(range(len(plan_chunks))),)
+    return StepPlan(
+        name,
+        tuple(plan_chunks),
+        routes,
+        (model.num_layers,),
+        np.zeros(opts.steps, dtype=np.int64),
+        (),
+        meta,
+    )
+
+
+def vla_actions(model, opts: WorkloadOptions, token_us: float = 0.0) -> StepPlan:
+    """OpenVLA's loop: vision + prefill, then --new-tokens action tokens with a KV cache."""
+    prompt = opts.prompt_tokens or _tokens(model, "prompt", DEFAULT_PROMPT_TOKENS)
+    seq = _tokens(model, "vision", 0) + prompt
+    new = opts.new_tokens or 7  # OpenVLA: one token per action dimension (7-DoF)
+    lm = _one(model, "lm_head")["name"]
+    prefill = Chunk(
+        name="vision + prefill",
+        passes=(
+            *_frame_passes(model, seq - prompt, prompt),
+            *_layers(model, 1, model.num_layers, seq, 0),
+            Pass(lm, 1, 0),
+        ),
+        host_us=FRAME_PREPROCESS_US + token_us,
+        prefill_tokens=seq,
+        decode_tokens=0,
+    )
+    chunks = [prefill, *_decode_chunks(model, seq, new, token_us)]
+    return _single_route(chunks, "vla-actions", model, opts, {"seq": seq, "new_tokens": new})
+
+
+def llm_decode(model, opts: WorkloadOptions, token_us: float = 0.0) -> StepPlan:
+    """Text prefill of --prompt-tokens, then --new-tokens decoded (token 1 from the prefill)."""
+    prompt = opts.prompt_tokens or 16  # "short prompt" of the calibration points (assumption)
+    new = opts.new_tokens or 128
+    prefill = Chunk(
+        name="prefill",
+        passes=(
+            Pass(_one(model, "embed")["name"], prompt),
+            *_layers(model, 1, model.num_layers, prompt, 0),
+            Pass(_one(model, "lm_head")["name"], 1, 0),
+        ),
+        host_us=token_us,
+        prefill_tokens=prompt,
+    )
+    chunks = [prefill, *_decode_chunks(model, prompt, new, token_us)]
+    return _single_route(chunks, "llm-decode", model, opts, {"prompt": prompt, "new_tokens": new})
+
+
+def single_pass(model, opts: WorkloadOptions, token_us: float = 0.0) -> StepPlan:
+    """One forward of every segment in manifest order (an --onnx graph is one segment)."""
+    del token_us
+    seq = opts.prompt_tokens or 1
+    passes = tuple(Pass(s["name"], seq, 0) for s in model.segments)
+    return _single_route([Chunk("forward", passes)], "single-pass", model, opts, {"seq": seq})
+
+
+WORKLOADS: dict[str, Callable[..., StepPlan]] = {
+    "nav-step": nav_step,
+    "vla-actions": vla_actions,
+    "llm-decode": llm_decode,
+    "single-pass": single_pass,
+}
+
+
+def check_options(opts: WorkloadOptions, num_layers: int) -> None:
+    """Range checks that need no graph: one-line errors naming the option."""
+    if not 1 <= opts.steps <= 10_000_000:
+        raise EmuError(f"--steps {opts.steps}: must be in 1..10000000")
+    for flag, value, hi in (
+        ("--prompt-tokens", opts.prompt_tokens, 131072),
+        ("--new-tokens", opts.new_tokens, 65536),
+    ):
+        if value is not None and not 1 <= value <= hi:
+            raise EmuError(f"{flag} {value}: must be in 1..{hi}")
+    exits = list(opts.exit_layers)
+    if exits != sorted(set(exits)) or any(not 1 <= e < num_layers for e in exits):
+        raise EmuError(
+            f"--exit-layers {exits}: need strictly increasing layers in 1..{num_layers - 1}"
+        )
+    if opts.depth_trace:
+        if opts.exit_probs:
+            raise EmuError("--exit-probs and --depth-trace are alternatives; give one")
+        return
+    probs = list(opts.exit_probs)
+    if len(probs) != len(exits):
+        raise EmuError(f"--exit-probs has {len(probs)} values for {len(exits)} --exit-layers")
+    if any(not 0.0 <= p <= 1.0 for p in probs) or sum(probs) > 1.0 + 1e-9:
+        raise EmuError(f"--exit-probs {probs}: each in [0, 1] and summing to <= 1")
+
+
+def build_plan(name: str, model, opts: WorkloadOptions, token_us: float = 0.0) -> StepPlan:
+    """The named workload's step plan for ``model`` (a SegmentedModel)."""
+    if name not in WORKLOADS:
+        raise EmuError(f"unknown workload {name!r}; choose one of {', '.join(WORKLOADS)}")
+    check_options(opts, model.num_layers)
+    return WORKLOADS[name](model, opts, token_us=token_us)
