@@ -84,7 +84,9 @@ class Room:
     name: str
     type: str
     bbox_xz: tuple[float, float, float, float]
-    cells: list[tuple[int, int]] = field(default_factory=list)  # coarse (row, col) cells
+    # Axis-aligned (x0, z0, x1, z1) rectangles whose union is the room (rooms are grown on a
+    # coarse grid, so they can be L-shaped).
+    rects: list[tuple[float, float, float, float]] = field(default_factory=list)
 
 
 @dataclass
@@ -133,6 +135,10 @@ class Scene:
             self.origin_xz[0] + (np.asarray(col) + 0.5) * self.cell_m,
             self.origin_xz[1] + (np.asarray(row) + 0.5) * self.cell_m,
         )
+
+    def cell_slice(self, bbox_xz) -> tuple[slice, slice]:
+        """(rows, cols) slices of every cell overlapping the open box (x0, z0, x1, z1)."""
+        return box_slice(bbox_xz, self.origin_xz, self.cell_m, self.shape)
 
     def is_navigable(self, x: float, z: float) -> bool:
         r, c = self.world_to_cell(x, z)
@@ -219,7 +225,7 @@ class Scene:
                 for i in head["instances"]
             ]
             rooms = [
-                Room(r["name"], r["type"], tuple(r["bbox_xz"]), [tuple(c) for c in r["cells"]])
+                Room(r["name"], r["type"], tuple(r["bbox_xz"]), [tuple(c) for c in r["rects"]])
                 for r in head["rooms"]
             ]
             return cls(
@@ -251,6 +257,17 @@ def navigable_from_occupancy(occupancy: np.ndarray, cell_m: float = CELL_M):
     # EDT measures centre to blocked-cell centre; the wall face is half a cell nearer.
     clearance = np.maximum(clearance - cell_m / 2, 0.0).astype(np.float32)
     return clearance, clearance > ERODED_RADIUS_M
+
+
+def box_slice(bbox_xz, origin_xz, cell_m: float, shape) -> tuple[slice, slice]:
+    """Grid slices of the cells a box overlaps (a hair of tolerance against float noise)."""
+    x0, z0, x1, z1 = bbox_xz
+    ox, oz = origin_xz
+    r0 = max(0, math.floor((z0 - oz) / cell_m + 1e-6))
+    r1 = min(shape[0], math.ceil((z1 - oz) / cell_m - 1e-6))
+    c0 = max(0, math.floor((x0 - ox) / cell_m + 1e-6))
+    c1 = min(shape[1], math.ceil((x1 - ox) / cell_m - 1e-6))
+    return slice(r0, max(r0, r1)), slice(c0, max(c0, c1))
 
 
 def heading(yaw: float) -> tuple[float, float]:
