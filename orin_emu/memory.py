@@ -96,20 +96,25 @@ def activation_peak(passes: Sequence[Sequence[Kernel]], kv_passes: Sequence[bool
 def peak_memory(
     *,
     weights_by_segment: dict[str, int],
-    passes: Sequence[Sequence[Kernel]],
-    decoder_pass: Sequence[bool],
+    chunks: Sequence[tuple[Sequence[Sequence[Kernel]], Sequence[bool]]],
     kv_pass: Sequence[Kernel] | None,
     num_kv_layers: int,
     cuda_reserved_gb: float,
     dram_gb: float,
     os_reserved_gb: float,
 ) -> MemoryReport:
-    """Decompose peak memory; ``kv_pass`` is one decoder pass at the run's longest context."""
+    """Decompose peak memory.
+
+    ``chunks`` holds, per chunk (passes up to a sync), its kernel lists and which are decoder
+    passes; between chunks only the KV cache persists, so the worst chunk sets the activations.
+    ``kv_pass`` is one decoder pass at the run's longest context.
+    """
     kv = sum(t.nbytes for t in kv_outputs(kv_pass)) * num_kv_layers if kv_pass else 0
+    activations = max((activation_peak(p, flags) for p, flags in chunks), default=0)
     return MemoryReport(
         weights_bytes=int(sum(weights_by_segment.values())),
         weights_by_segment=dict(weights_by_segment),
-        activations_bytes=int(activation_peak(passes, decoder_pass)),
+        activations_bytes=int(activations),
         kv_cache_bytes=int(kv),
         runtime_bytes=int(cuda_reserved_gb * GB),
         available_bytes=int((dram_gb - os_reserved_gb) * GB),

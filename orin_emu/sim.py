@@ -29,11 +29,14 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import simpy
 
+from orin_emu.chrome_trace import write_trace
 from orin_emu.errors import EmuError
 from orin_emu.hardware import KernelTable
 from orin_emu.ir import Kernel
-from orin_emu.power import ThermalModel
+from orin_emu.memory import MemoryReport, peak_memory
+from orin_emu.power import Activity, ThermalModel, module_power_w
 from orin_emu.profile import Profile
+from orin_emu.report import RunResult
 from orin_emu.runtime import Runtime, cpu_scale, get_runtime
 from orin_emu.workload import Chunk, Pass, StepPlan
 
@@ -365,25 +368,23 @@ class Simulator:
                     self.rec.bg_on_s += dt
                 self.bg_on = not self.bg_on
 
-    def _power_w(self, gpu_dyn_w: float) -> float:
-        """Module power: static + GPU idle + GPU dynamic + busy CPU cores (ours + background)."""
-        pw = self.profile.power
-        busy = 1 + (self.cores if self.bg_on else 0)
-        return pw.static_w + pw.gpu_idle_w + gpu_dyn_w + busy * self._cpu_core_w()
+    def _base_power_w(self, background: bool) -> float:
+        """Module power without GPU kernels: static, GPU idle, busy cores and their DRAM traffic.
 
-    def _cpu_core_w(self) -> float:
-        """A busy core's power, scaled with clock x V^2 ~ f^2 (assumption: V roughly ~ f)."""
-        ratio = self.mode.cpu_max_mhz / max(
-            m.cpu_max_mhz for m in self.profile.power_modes.values()
-        )
-        return self.profile.power.cpu_core_active_w * ratio**2
+        The inference thread holds one core throughout a step (CUDA's default sync spins);
+        a burst adds every online core and its DRAM stream.
+        """
+        busy = 1 + (self.cores if background else 0)
+        bg_bytes = self.cores * BG_DRAM_GBS_PER_CORE * 1e9 if background else 0.0
+        act = Activity(cpu_cores_busy=busy, dram_bytes_per_s=bg_bytes)
+        return module_power_w(self.profile, self.mode, self.clock, act)
 
     def _governor(self) -> simpy.events.Event:
         """Each DVFS interval: last interval's power -> thermal model -> GPU clock."""
         dt = self.profile.thermal.dvfs_interval_ms * 1e-3
         while True:
             yield self.env.timeout(dt)
-            watts = self._power_w(0.0) + self.meter.take() / dt
+            watts = self._base_power_w(self.bg_on) + self.meter.take() / dt
             self.thermal.step(dt, watts)
             self.clock = min(self.thermal.clock_mhz, self.cap_mhz)
             self.rec.timeline.append((self.env.now, self.thermal.temp_c, self.clock))
@@ -409,8 +410,7 @@ class Simulator:
         env, rec, plan = self.env, self.rec, self.plan
         jitter, hit, wait = self._draws()
         period = self.cfg.period_ms * 1e-3 if self.cfg.period_ms else None
-        pw = self.profile.power
-        own_w = pw.static_w + pw.gpu_idle_w + self._cpu_core_w()  # the step's share: no background
+        own_w = self._base_power_w(False)  # a step's own energy leaves the background out
         chunks = plan.chunks
         for step, route in enumerate(plan.step_routes):
             if period is not None and env.now < step * period:
@@ -507,3 +507,79 @@ class Simulator:
             (env.now, self.thermal.temp_c if self.thermal else float("nan"), self.clock)
         )
         return self.rec
+
+
+def _weights_by_instance(model, plan: StepPlan, precision: str | None) -> dict[str, int]:
+    """Stored weight bytes of every segment instance the plan runs (decoder once per layer)."""
+    per_segment = model.weight_bytes(precision)
+    used = {p.segment for chunk in plan.chunks for p in chunk.passes}
+    out = {}
+    for seg in model.segments:
+        name = seg["name"]
+        if name in used:
+            copies = len(seg.get("layers", ())) if seg.get("role") == "decoder" else 1
+            out[name] = int(per_segment.get(name, 0)) * max(copies, 1)
+    return out
+
+
+def plan_memory(model, plan: StepPlan, pricer: ChunkPricer, profile: Profile) -> MemoryReport:
+    """Peak memory of the plan: weights used, worst chunk's activations, KV at the end."""
+    decoders = {s["name"] for s in model.segments if s.get("role") == "decoder"}
+    chunks, kv_pass = [], None
+    for chunk in plan.chunks:
+        passes = [pricer.kernels(p) for p in chunk.passes]
+        chunks.append((passes, [p.segment in decoders for p in chunk.passes]))
+        kv_pass = next(
+            (ks for p, ks in zip(chunk.passes, passes, strict=True) if p.segment in decoders),
+            kv_pass,
+        )
+    return peak_memory(
+        weights_by_segment=_weights_by_instance(model, plan, pricer.precision),
+        chunks=chunks,
+        kv_pass=kv_pass,
+        num_kv_layers=model.num_layers,
+        cuda_reserved_gb=profile.cuda_reserved_gb,
+        dram_gb=profile.dram_gb,
+        os_reserved_gb=profile.os_reserved_gb,
+    )
+
+
+def emulate(
+    model,
+    plan: StepPlan,
+    cfg: SimConfig,
+    *,
+    trace_out: str | None = None,
+    inputs: dict | None = None,
+) -> RunResult:
+    """Run ``plan`` on ``model`` under ``cfg`` and collect the report (and a trace of step 0)."""
+    sim = Simulator(model, plan, cfg)
+    rec = sim.run(detailed_steps=1 if trace_out else 0)
+    chunks = plan.chunks
+    route0 = plan.routes[-1]
+    result = RunResult(
+        workload=plan.workload,
+        latency_s=rec.latency_s,
+        energy_j=rec.energy_j,
+        flops=rec.flops,
+        step_routes=plan.step_routes,
+        route_layers=plan.route_layers,
+        exit_layers=plan.exit_layers,
+        memory=plan_memory(model, plan, sim.pricer, cfg.profile),
+        timeline=rec.timeline,
+        prefill_s=rec.prefill_s,
+        decode_s=rec.decode_s,
+        prefill_tokens=sum(chunks[i].prefill_tokens for i in route0),
+        decode_tokens=sum(chunks[i].decode_tokens for i in route0),
+        deadline_missed=rec.missed if cfg.period_ms else None,
+        bg_on_fraction=rec.bg_on_s / sim.env.now if sim.env.now > 0 else 0.0,
+        inputs=dict(inputs or {}),
+    )
+    if trace_out:
+        meta = {
+            "device": f"{cfg.profile.name} {sim.mode.name}",
+            "step": 0,
+            "exit_layer": int(plan.route_layers[plan.step_routes[0]]),
+        }
+        write_trace(trace_out, rec.trace, meta)
+    return result

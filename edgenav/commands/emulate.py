@@ -1,0 +1,258 @@
+"""``edgenav emulate``: run a model on an emulated Jetson and report latency, memory and energy.
+
+``--arch`` exports the architecture's segment graphs without weights (meta device) into a cache
+folder keyed by the export's content hash ($EDGENAV_CACHE or ~/.cache/edgenav), adding the
+EdgeNav-QE action heads (exit heads after ``--exit-layers`` and the final head) that nav-step
+needs; ``--onnx`` emulates any single graph. orin_emu does the rest from the ONNX files alone.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+from pathlib import Path
+
+from edgenav.errors import EdgeNavError
+from orin_emu.errors import EmuError
+from orin_emu.report import RunResult
+
+PRECISIONS = ("fp16", "w8a8", "w8a16", "w4a16", "nf4")
+WORKLOADS = ("nav-step", "vla-actions", "llm-decode", "single-pass")
+RUNTIMES = ("tensorrt", "torch-eager", "mlc")
+NF4_KERNELS = ("bnb", "fused")
+
+
+def cache_root() -> Path:
+    return Path(os.environ.get("EDGENAV_CACHE") or Path.home() / ".cache" / "edgenav")
+
+
+def _int_list(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated integers, got {text!r}"
+        ) from None
+
+
+def _float_list(text: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated numbers, got {text!r}"
+        ) from None
+
+
+def _action_heads(exit_layers: tuple[int, ...]):
+    """Export hook: one exit head per exit layer (one shared graph) and the final head."""
+    from edgenav.arch.llama import RMSNorm
+    from edgenav.export import Segment
+    from edgenav.model.exits import ActionHead
+
+    def segments(ctx) -> list[Segment]:
+        d = ctx.text.hidden_size
+        with ctx.device:
+            head = ActionHead(d, RMSNorm(d, ctx.text.rms_norm_eps)).to(ctx.dtype)
+            final = ActionHead(d, ctx.backbone.norm).to(ctx.dtype)
+        example = {"last_hidden": ctx.tensor(1, d)}
+        out = [
+            Segment(
+                f"exit_{layer}",
+                "exit_head",
+                head if i == 0 else None,
+                dict(example),
+                ("logits",),
+                fields={"after_layer": layer},
+                onnx="exit_head.onnx",
+            )
+            for i, layer in enumerate(exit_layers)
+        ]
+        return [*out, Segment("final", "final_head", final, dict(example), ("logits",))]
+
+    return segments
+
+
+def _exit_layers(args: argparse.Namespace, cfg) -> tuple[int, ...]:
+    """Exit heads to export: --exit-layers, else the exits a --depth-trace visits."""
+    from orin_emu.workload import read_depth_trace
+
+    if args.exit_layers or not args.depth_trace:
+        return tuple(args.exit_layers or ())
+    depth = (getattr(cfg, "text", None) or cfg).num_hidden_layers
+    return tuple(sorted({int(v) for v in read_depth_trace(args.depth_trace, depth)} - {depth}))
+
+
+def export_arch(arch: str, args: argparse.Namespace) -> Path:
+    """Weightless segment export of ``arch`` with action heads, cached by content."""
+    from edgenav.arch.config import load_arch, to_dict
+    from edgenav.export import export_segments
+
+    cfg = load_arch(arch)
+    exits = _exit_layers(args, cfg)
+    key = json.dumps(
+        {"arch": to_dict(cfg), "exits": list(exits), "heads": "action/1"},
+        sort_keys=True,
+        default=str,
+    )
+    digest = hashlib.sha256(key.encode()).hexdigest()[:16]
+    out = cache_root() / "segments" / f"{cfg.name}-{digest}"
+    return export_segments(
+        cfg,
+        out,
+        weightless=True,
+        exit_layers=exits,
+        extra_segments=_action_heads(exits),
+        cache_key=digest,
+    )
+
+
+def load_model(args: argparse.Namespace):
+    from orin_emu.segments import SegmentedModel
+
+    if args.onnx:
+        return SegmentedModel.from_onnx(args.onnx)
+    return SegmentedModel.load(export_arch(args.arch, args))
+
+
+def inputs_echo(args: argparse.Namespace, model, mode: str) -> dict:
+    keys = (
+        "arch",
+        "onnx",
+        "precision",
+        "profile",
+        "runtime",
+        "workload",
+        "prompt_tokens",
+        "new_tokens",
+        "steps",
+        "exit_layers",
+        "exit_probs",
+        "depth_trace",
+        "cpu_load",
+        "ambient_c",
+        "cooling",
+        "clock_cap",
+        "period_ms",
+        "nf4_kernel",
+        "seed",
+    )
+    echo = {k: getattr(args, k) for k in keys}
+    echo |= {
+        "power_mode": mode,
+        "thermal": not args.no_thermal,
+        "model": model.manifest.get("model", "?"),
+    }
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in echo.items()}
+
+
+def run(args: argparse.Namespace) -> RunResult:
+    """Build the plan and the config from parsed arguments and emulate (shared with tests)."""
+    from orin_emu.profile import load_profile
+    from orin_emu.runtime import get_runtime
+    from orin_emu.sim import SimConfig, emulate
+    from orin_emu.workload import WorkloadOptions, build_plan
+
+    if args.workload == "single-pass" and not args.onnx:
+        raise EdgeNavError("--workload single-pass needs --onnx PATH (one forward of a graph)")
+    if args.exit_probs and not args.exit_layers:
+        raise EdgeNavError("--exit-probs needs --exit-layers")
+    profile = load_profile(args.profile)
+    mode = profile.mode(args.power_mode)
+    if args.cooling is not None and args.cooling not in profile.thermal.r_c_per_w:
+        allowed = ", ".join(profile.thermal.r_c_per_w)
+        raise EmuError(
+            f"--cooling {args.cooling!r}: unknown for {profile.name}; allowed: {allowed}"
+        )
+    runtime = get_runtime(args.runtime)
+    cfg = SimConfig(
+        profile=profile,
+        power_mode=mode.name,
+        runtime=runtime.name,
+        precision=args.precision,
+        nf4_kernel=args.nf4_kernel,
+        cpu_load=args.cpu_load,
+        ambient_c=args.ambient_c,
+        cooling=args.cooling,
+        clock_cap=args.clock_cap,
+        thermal=not args.no_thermal,
+        period_ms=args.period_ms,
+        seed=args.seed,
+    )
+    model = load_model(args)
+    opts = WorkloadOptions(
+        steps=args.steps,
+        prompt_tokens=args.prompt_tokens,
+        new_tokens=args.new_tokens,
+        exit_layers=tuple(args.exit_layers or ()),
+        exit_probs=tuple(args.exit_probs or ()),
+        depth_trace=args.depth_trace,
+        seed=args.seed,
+    )
+    plan = build_plan(args.workload, model, opts, token_us=runtime.token_us)
+    return emulate(
+        model, plan, cfg, trace_out=args.trace_out, inputs=inputs_echo(args, model, mode.name)
+    )
+
+
+def _main(args: argparse.Namespace) -> int:
+    result = run(args)
+    if args.json:
+        print(json.dumps(result.summary()))
+    else:
+        print(result.table())
+        if args.trace_out:
+            print(f"trace of step 0 written to {args.trace_out}")
+    return 0
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--arch", help="built-in architecture name or a config.json path")
+    src.add_argument("--onnx", help="any ONNX graph (emulated as one segment)")
+    p.add_argument(
+        "--precision",
+        choices=PRECISIONS,
+        default=None,
+        help="stored weight format (default: as the graph stores it)",
+    )
+    p.add_argument("--profile", required=True, help="profile name (profiles/) or a .toml path")
+    p.add_argument("--power-mode", default=None, help="nvpmodel mode name (default: profile's)")
+    p.add_argument("--runtime", choices=RUNTIMES, default="tensorrt")
+    p.add_argument("--workload", choices=WORKLOADS, required=True)
+    p.add_argument("--prompt-tokens", type=int, default=None)
+    p.add_argument("--new-tokens", type=int, default=None)
+    p.add_argument("--steps", type=int, default=100)
+    depth = p.add_argument_group("variable depth (nav-step)")
+    depth.add_argument("--exit-layers", type=_int_list, default=None, help="e.g. 6,12,18")
+    depth.add_argument(
+        "--exit-probs",
+        type=_float_list,
+        default=None,
+        help="fraction of steps leaving at each exit, e.g. 0.3,0.1,0.05",
+    )
+    depth.add_argument("--depth-trace", default=None, help="file: one exit layer per step per line")
+    p.add_argument("--cpu-load", type=float, default=0.0, help="background CPU utilisation 0..1")
+    p.add_argument("--ambient-c", type=float, default=None)
+    p.add_argument("--cooling", default=None, help="cooling solution (profile's r_c_per_w keys)")
+    p.add_argument("--clock-cap", type=float, default=1.0, help="fixed GPU clock cap, 0..1 of max")
+    p.add_argument("--no-thermal", action="store_true", help="no thermal model / DVFS")
+    p.add_argument(
+        "--period-ms", type=float, default=None, help="control period (default: back to back)"
+    )
+    p.add_argument("--nf4-kernel", choices=NF4_KERNELS, default="bnb")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--trace-out", default=None, help="write a Chrome/Perfetto trace of step 0")
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "emulate",
+        help="emulate a model on a Jetson Orin profile",
+        description=__doc__.splitlines()[0],
+    )
+    add_arguments(p)
+    p.set_defaults(func=_main)
