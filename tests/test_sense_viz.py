@@ -35,7 +35,7 @@ def box_room_scene(size=4.0, box=(0.6, -1.6, 1.2, -1.0)):
         seg_instance=[1] * 4 + [2] * 4,
         seg_y=[[0, 2.5]] * 4 + [[0, 0.6]] * 4,
         instances=instances,
-        rooms=[Room("r0", "bedroom", (-h, -h, h, h))],
+        rooms=[Room("r0", "bedroom", (-h, -h, h, h), [(-h, -h, h, h)])],
     )
 
 

@@ -50,7 +50,7 @@ class MapCanvas:
         _draw_scene(ax, scene, self.extent, goal_ids)
         if view_points_xz is not None and len(view_points_xz):
             vp = np.asarray(view_points_xz)
-            ax.scatter(vp[:, 0], vp[:, 1], s=4, c="#20b040", marker="s", linewidths=0)
+            ax.scatter(vp[:, 0], vp[:, 1], s=9, c="#20b040", marker="s", linewidths=0)
         ax.set_xlim(self.extent[0], self.extent[1])
         ax.set_ylim(self.extent[3], self.extent[2])  # z grows downwards, as the grid rows
         fig.canvas.draw()
@@ -90,10 +90,11 @@ def _draw_scene(ax, scene: Scene, extent, goal_ids) -> None:
     img[scene.navigable] = 1.0
     img[scene.occupancy] = 0.25
     ax.imshow(img, extent=(extent[0], extent[1], extent[3], extent[2]), interpolation="nearest")
-    for room in scene.rooms:
-        x0, z0, x1, z1 = room.bbox_xz
+    for room in scene.rooms:  # rooms are unions of rectangles (L shapes)
         colour = ROOM_COLOURS.get(room.type, "#cccccc")
-        ax.add_patch(Rectangle((x0, z0), x1 - x0, z1 - z0, color=colour, alpha=0.25, lw=0))
+        for x0, z0, x1, z1 in room.rects or [room.bbox_xz]:
+            ax.add_patch(Rectangle((x0, z0), x1 - x0, z1 - z0, color=colour, alpha=0.25, lw=0))
+        x0, z0, x1, z1 = room.rects[0] if room.rects else room.bbox_xz
         ax.text((x0 + x1) / 2, (z0 + z1) / 2, room.type, fontsize=6, ha="center", alpha=0.6)
     for inst_id in goal_ids:
         x0, z0, x1, z1 = scene.instance(inst_id).bbox_xz
