@@ -4,6 +4,7 @@ import bitsandbytes.functional as bnbf
 import numpy as np
 import pytest
 import torch
+from test_quant_toys import toy
 from torch import nn
 
 from edgenav.errors import EdgeNavError
@@ -17,28 +18,6 @@ from edgenav.quant import (
     nf4_weight,
     quantize_model_nf4,
 )
-
-
-class ToyBlock(nn.Module):
-    """Llama-shaped linears (HF names) in a cheap residual block."""
-
-    def __init__(self, d: int = 128, ff: int = 256):
-        super().__init__()
-        for name in ("q_proj", "k_proj", "v_proj", "o_proj"):
-            setattr(self, name, nn.Linear(d, d, bias=False))
-        self.gate_proj, self.up_proj = nn.Linear(d, ff, bias=False), nn.Linear(d, ff, bias=False)
-        self.down_proj = nn.Linear(ff, d, bias=False)
-        self.head = nn.Linear(d, 4)
-
-    def forward(self, x):
-        x = x + self.o_proj(self.v_proj(x) * torch.sigmoid(self.q_proj(x) + self.k_proj(x)))
-        x = x + self.down_proj(nn.functional.silu(self.gate_proj(x)) * self.up_proj(x))
-        return self.head(x)
-
-
-def toy(seed=0):
-    torch.manual_seed(seed)
-    return ToyBlock().eval()
 
 
 def reference_nf4(w: np.ndarray, bs: int):

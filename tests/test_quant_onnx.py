@@ -1,62 +1,23 @@
 """ONNX rewrite: quantized linears become onnxruntime's quantized operators and match torch."""
 
-import warnings
-
 import numpy as np
 import onnx
-import onnxruntime as ort
 import pytest
 import torch
+from test_quant_toys import export, inputs, op_types, rel_err, run_ort, toy
 from torch import nn
 
 from edgenav.errors import EdgeNavError
 from edgenav.quant import (
+    GPTQLinear,
     add_lora,
     dequantized_copy,
+    gptq_quantize_model,
     map_folded_weights,
     quantize_model_nf4,
     quantize_onnx_linears,
     quantized_weights,
 )
-
-
-class ToyBlock(nn.Module):
-    """Llama-shaped linears (HF names, a biased one) in a cheap residual block."""
-
-    def __init__(self, d: int = 128, ff: int = 384):
-        super().__init__()
-        for name in ("q_proj", "k_proj", "v_proj", "o_proj"):
-            setattr(self, name, nn.Linear(d, d, bias=name == "q_proj"))
-        self.gate_proj, self.up_proj = nn.Linear(d, ff, bias=False), nn.Linear(d, ff, bias=False)
-        self.down_proj = nn.Linear(ff, d, bias=False)
-
-    def forward(self, x):
-        x = x + self.o_proj(self.v_proj(x) * torch.sigmoid(self.q_proj(x) + self.k_proj(x)))
-        return x + self.down_proj(nn.functional.silu(self.gate_proj(x)) * self.up_proj(x))
-
-
-def toy(seed=0, device="cpu"):
-    torch.manual_seed(seed)
-    return ToyBlock().to(device).eval()
-
-
-def export(model, x, optimize=False) -> onnx.ModelProto:
-    with warnings.catch_warnings(), torch.no_grad():
-        warnings.simplefilter("ignore")
-        return torch.onnx.export(model, (x,), dynamo=True, optimize=optimize).model_proto
-
-
-def run_ort(model: onnx.ModelProto, feeds: dict) -> np.ndarray:
-    sess = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
-    return sess.run(None, feeds)[0]
-
-
-def op_types(model):
-    return [n.op_type for n in model.graph.node]
-
-
-def rel_err(a, b):
-    return float(np.abs(a - b).max() / np.abs(b).max())
 
 
 @pytest.mark.parametrize("shape", [(6, 128), (2, 5, 128)])  # Gemm / Transpose+MatMul patterns
@@ -68,7 +29,7 @@ def test_nf4_matmulbnb4_matches_bitsandbytes(shape):
     graph = quantize_onnx_linears(export(dequantized_copy(model), x), quantized_weights(model))
     onnx.checker.check_model(graph)
     ops = op_types(graph)
-    assert ops.count("MatMulBnb4") == 7 and "Gemm" not in ops and "Transpose" not in ops
+    assert ops.count("MatMulBnb4") == 8 and "Gemm" not in ops and "Transpose" not in ops
     assert not [t for t in graph.graph.initializer if t.data_type == onnx.TensorProto.FLOAT
                 and len(t.dims) == 2]  # fmt: skip
     out = run_ort(graph, {"x": x.numpy()})
@@ -88,7 +49,26 @@ def test_nf4_lora_kept_as_low_rank_matmuls():
     assert "q_proj.base_layer.weight" in weights
     graph = quantize_onnx_linears(export(dequantized_copy(model), x), weights)
     ops = op_types(graph)
-    assert ops.count("MatMulBnb4") == 7 and ops.count("MatMul") == 4  # lora_A, lora_B on q, v
+    assert ops.count("MatMulBnb4") == 8 and ops.count("MatMul") == 4  # lora_A, lora_B on q, v
+    assert rel_err(run_ort(graph, {"x": x.numpy()}), ref) < 2e-5
+
+
+@pytest.mark.parametrize("group", [128, -1])
+def test_gptq_matmulnbits_matches_torch_module(group):
+    calib = [inputs(4, 16, 128, seed=s) for s in range(2)]
+    model = gptq_quantize_model(toy(), calib, group_size=group)
+    x = inputs(2, 5, 128, seed=7)
+    with torch.no_grad():
+        ref = model(x).numpy()
+    weights = quantized_weights(model)
+    assert len(weights) == 8 and all(isinstance(m, GPTQLinear) for m in [model.down_proj])
+    graph = quantize_onnx_linears(export(dequantized_copy(model), x), weights)
+    onnx.checker.check_model(graph)
+    nodes = [n for n in graph.graph.node if n.op_type == "MatMulNBits"]
+    assert len(nodes) == 8
+    down = next(n for n in nodes if "down_proj" in n.input[1])
+    attrs = {a.name: onnx.helper.get_attribute_value(a) for a in down.attribute}
+    assert attrs == {"K": 384, "N": 128, "bits": 4, "block_size": 128 if group == 128 else 512}
     assert rel_err(run_ort(graph, {"x": x.numpy()}), ref) < 2e-5
 
 
@@ -98,10 +78,10 @@ def test_folded_transposed_initializers():
     x = torch.randn(2, 5, 128)
     graph = export(flat, x, optimize=True)  # constant-folds Transpose(W) into "val_*"
     names = map_folded_weights(graph, dict(flat.named_parameters()))
-    assert len(names) == 7 and all(k not in dict(flat.named_parameters()) for k in names)
+    assert len(names) == 8 and all(k not in dict(flat.named_parameters()) for k in names)
     qw = quantized_weights(model)
     graph = quantize_onnx_linears(graph, {k: qw[v] for k, v in names.items()})
-    assert op_types(graph).count("MatMulBnb4") == 7
+    assert op_types(graph).count("MatMulBnb4") == 8
     with torch.no_grad():
         ref = model(x).numpy()
     assert rel_err(run_ort(graph, {"x": x.numpy()}), ref) < 2e-5
@@ -115,7 +95,7 @@ def test_weightless_graph_same_operators_and_runs(tmp_path):
     assert not graph.graph.initializer
     q = quantize_onnx_linears(graph, weightless=True, scheme="nf4", skip=("down_proj",))
     ops = op_types(q)
-    assert ops.count("MatMulBnb4") == 6 and ops.count("MatMul") == 1
+    assert ops.count("MatMulBnb4") == 7 and ops.count("MatMul") == 1
     decl = {v.name: v for v in q.graph.input}
     b = decl["q_proj.weight.B"].type.tensor_type
     assert b.elem_type == onnx.TensorProto.UINT8 and [d.dim_value for d in b.shape.dim] == [8192]

@@ -1,6 +1,13 @@
 """Quantization for EdgeNav-QE: NF4 (bitsandbytes) + LoRA (peft), INT8 w8a8, GPTQ 4-bit,
 and the ONNX rewrite that turns quantized linears into onnxruntime's quantized operators."""
 
+from edgenav.quant.gptq import (
+    GPTQLinear,
+    GPTQWeight,
+    gptq_quantize,
+    gptq_quantize_model,
+    rtn_quantize,
+)
 from edgenav.quant.lora import add_lora, lora_layers, merge_lora
 from edgenav.quant.nf4 import (
     NF4_CODE,
@@ -17,6 +24,11 @@ from edgenav.quant.onnx_ops import ONNX_SCHEMES, map_folded_weights, quantize_on
 from edgenav.quant.views import dequantized_copy, quantized_weights
 
 __all__ = [
+    "GPTQLinear",
+    "GPTQWeight",
+    "gptq_quantize",
+    "gptq_quantize_model",
+    "rtn_quantize",
     "ONNX_SCHEMES",
     "dequantized_copy",
     "map_folded_weights",

@@ -84,6 +84,58 @@ def _bnb4_nodes(a, y, names, n, k, attrs):
 register_scheme("nf4", OnnxScheme(_bnb4_spec, _bnb4_arrays, _bnb4_nodes, _bnb4_attrs))
 
 
+# ----------------------------------------------------------------------------- GPTQ (MatMulNBits)
+def _nbits_attrs(w, n, k):
+    """block_size = the GPTQ group (a power of 2 >= 16); per-row (-1) maps to one block >= K."""
+    group = w.group_size if w is not None else 128
+    bs = max(16, 1 << (group - 1).bit_length())
+    if w is not None and bs != group and w.num_groups != 1:
+        raise EdgeNavError(
+            f"quantize_onnx_linears: MatMulNBits needs a power-of-2 group, got {group}"
+        )
+    return {"block_size": bs, "k_blocks": -(-k // bs)}
+
+
+def _nbits_spec(n, k, dt, attrs):
+    bs, kb = attrs["block_size"], attrs["k_blocks"]
+    return {
+        "B": (np.dtype(np.uint8), (n, kb, bs // 2)),
+        "scales": (dt, (n, kb)),
+        "zero_points": (np.dtype(np.uint8), (n, (kb + 1) // 2)),
+    }
+
+
+def _nbits_arrays(w, dt):
+    n, k = w.shape
+    bs = _nbits_attrs(w, n, k)["block_size"]
+    codes = torch.nn.functional.pad(w.codes(), (0, (-k) % bs))  # pad K up to whole blocks
+    packed = codes[:, 0::2] | (codes[:, 1::2] << 4)  # low nibble first (the opposite of bnb)
+    return {
+        "B": packed.reshape(n, -1, bs // 2).numpy(),
+        "scales": w.scales.float().numpy().astype(dt),
+        "zero_points": w.qzeros.numpy(),
+    }
+
+
+def _nbits_nodes(a, y, names, n, k, attrs):
+    return [
+        helper.make_node(
+            "MatMulNBits",
+            [a, names["B"], names["scales"], names["zero_points"]],
+            [y],
+            name=f"{y}_MatMulNBits",
+            domain=MS_DOMAIN,
+            K=k,
+            N=n,
+            bits=4,
+            block_size=attrs["block_size"],
+        )
+    ]
+
+
+register_scheme("gptq4", OnnxScheme(_nbits_spec, _nbits_arrays, _nbits_nodes, _nbits_attrs))
+
+
 # ----------------------------------------------------------------------------- graph rewrite
 @dataclass
 class _Site:

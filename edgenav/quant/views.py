@@ -16,10 +16,14 @@ import bitsandbytes as bnb
 import torch
 from torch import nn
 
+from edgenav.quant.gptq import GPTQLinear
 from edgenav.quant.nf4 import nf4_weight, replace_module
 
 # module type -> function giving its quantized weight (NF4Weight, GPTQWeight, Int8Weight)
-WEIGHT_READERS: dict[type, Callable[[nn.Module], object]] = {bnb.nn.Linear4bit: nf4_weight}
+WEIGHT_READERS: dict[type, Callable[[nn.Module], object]] = {
+    bnb.nn.Linear4bit: nf4_weight,
+    GPTQLinear: lambda m: m.quantized,
+}
 
 
 def register_reader(cls: type, reader: Callable[[nn.Module], object]) -> None:
