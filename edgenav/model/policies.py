@@ -116,7 +116,8 @@ def run_offline(
     prev = None
     for k in range(heads):
         logits = head_logits[alive, k]
-        alive, prev = decider.record(policy, k, alive, logits, prev)
+        keep = decider.record(policy, k, alive, logits, prev)
+        alive, prev = alive[keep], logits[keep]
         if alive.numel() == 0:
             break
     return decider.result()
@@ -139,19 +140,19 @@ class DecisionLog:
         alive: torch.Tensor,
         logits: torch.Tensor,
         prev: torch.Tensor | None,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Note head ``k``'s verdict on ``alive``; return who runs on and their logits."""
+    ) -> torch.Tensor:
+        """Note head ``k``'s verdict on the ``alive`` samples; return the mask of who runs on."""
         logits = logits.detach().float()
         self.entropies[alive, k] = entropy(logits)
-        last = k == len(self.layers) - 1
-        stop = (
-            torch.ones_like(alive, dtype=torch.bool) if last else policy.exit_mask(k, logits, prev)
-        )
+        if k == len(self.layers) - 1:
+            stop = torch.ones_like(alive, dtype=torch.bool)
+        else:
+            stop = policy.exit_mask(k, logits, prev)
         done = alive[stop]
         self.action[done] = logits[stop].argmax(-1)
         self.exit_layer[done] = self.layers[k]
         self.logits[done] = logits[stop]
-        return alive[~stop], logits[~stop]
+        return ~stop
 
     def result(self) -> PolicyStep:
         return PolicyStep(self.action, self.exit_layer, self.entropies, self.logits)

@@ -1,0 +1,191 @@
+"""The navigation LAM: ARCH's Prismatic/OpenVLA model with an action space of four and exits.
+
+Inputs per step (Habitat observation keys, batched: a vectorised env stacks them on axis 0):
+- ``rgb`` uint8 [B, H, W, 3] and ``depth`` float32 [B, H, W, 1] (already in [0, 1]) at the env's
+  160x120. They are stacked as channels (RGB-D when the vision config has 4 input channels, RGB
+  only when it has 3, as OpenVLA-7B does), resized bilinearly (antialiased) to the ViT's square
+  input WITHOUT cropping, so the whole 79 deg HFOV is kept (objects at the image edge matter for
+  search; the aspect squeeze is a fixed warp the model learns), then mapped to [-1, 1].
+- ``objectgoal`` int64 [B, 1]: the goal category, as one prompt token.
+- ``prev_actions`` int64 [B, HISTORY]: the last four actions, oldest first, -1 = none yet
+  (episode start). Four actions cover a 120 deg turn sequence, enough to tell "I am scanning"
+  from "I am walking" and to break LEFT/RIGHT oscillation; position and heading (gps/compass)
+  are left out because the task is egocentric and the paper's LAM uses none.
+Prompt tokens sit at the top of the vocabulary (as OpenVLA's action tokens do): BOS, goal,
+history. The sequence is [vision tokens; BOS, goal, a_{t-4}..a_{t-1}], one KV-free pass per step.
+
+Output: logits over (STOP, FORWARD, LEFT, RIGHT) from an exit head after any of ``exit_layers``
+or from the final head (backbone final norm + the same 2-layer MLP). The 32k-vocabulary lm_head
+of OpenVLA is removed: four discrete actions need no token de-tokenisation.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from edgenav.arch.config import VLAConfig, load_arch
+from edgenav.arch.llama import RMSNorm
+from edgenav.arch.vla import PrismaticVLA
+from edgenav.errors import EdgeNavError
+from edgenav.model.exits import DEFAULT_EXIT_LAYERS, ActionHead, check_exit_layers
+from edgenav.model.policies import DecisionLog, ExitPolicy, PolicyStep
+
+NUM_CATEGORIES = 6  # HM3D ObjectNav: chair, bed, plant, toilet, tv_monitor, sofa
+HISTORY = 4
+BOS = 1  # Llama's BOS id
+NAV_TOKENS = NUM_CATEGORIES + 5  # goal ids, then STOP/FORWARD/LEFT/RIGHT/"none" history ids
+
+
+def prompt_ids(objectgoal: Tensor, prev_actions: Tensor, vocab_size: int) -> Tensor:
+    """[B, 2 + HISTORY] token ids: BOS, goal token, history tokens (top of the vocabulary)."""
+    goal = objectgoal.reshape(-1).long()
+    hist = prev_actions.reshape(goal.shape[0], -1).long()
+    if hist.shape[1] != HISTORY:
+        raise EdgeNavError(f"prev_actions has {hist.shape[1]} entries per step, need {HISTORY}")
+    if ((goal < 0) | (goal >= NUM_CATEGORIES)).any():
+        raise EdgeNavError(f"objectgoal {goal.tolist()} outside 0..{NUM_CATEGORIES - 1}")
+    if ((hist < -1) | (hist > 3)).any():
+        raise EdgeNavError(f"prev_actions {hist.tolist()} outside -1..3")
+    base = vocab_size - NAV_TOKENS
+    hist = torch.where(hist < 0, 4, hist)  # "no action yet"
+    bos = torch.full_like(goal, BOS)
+    return torch.cat([bos[:, None], (base + goal)[:, None], base + NUM_CATEGORIES + hist], 1)
+
+
+def frame_pixels(rgb: Tensor, depth: Tensor, image_size: int, channels: int) -> Tensor:
+    """[B, H, W, 3] uint8 + [B, H, W, 1] float -> [B, channels, S, S] float32 in [-1, 1]."""
+    if channels not in (3, 4):
+        raise EdgeNavError(f"vision encoder has {channels} input channels; the LAM feeds 3 or 4")
+    x = rgb.float() / 255.0
+    if channels == 4:
+        x = torch.cat([x, depth.float()], dim=-1)
+    x = x.permute(0, 3, 1, 2)
+    x = F.interpolate(x, size=(image_size, image_size), mode="bilinear", antialias=True)
+    return x * 2.0 - 1.0
+
+
+def _as_batch(value, dtype) -> Tensor:
+    return torch.as_tensor(np.asarray(value), dtype=dtype)
+
+
+class NavLAM(PrismaticVLA):
+    """PrismaticVLA + navigation prompt + exit heads; ``act`` really stops at the exit layer."""
+
+    def __init__(self, cfg: VLAConfig, exit_layers: Sequence[int] = DEFAULT_EXIT_LAYERS):
+        super().__init__(cfg)
+        text = cfg.text
+        if text.vocab_size <= NAV_TOKENS + BOS:
+            raise EdgeNavError(f"vocab_size={text.vocab_size} too small for the nav prompt")
+        self.exit_layers = check_exit_layers(exit_layers, text.num_hidden_layers)
+        del self.lm_head  # replaced by the 4-action heads
+        d = text.hidden_size
+        self.exits = nn.ModuleList(
+            ActionHead(d, RMSNorm(d, text.rms_norm_eps)) for _ in self.exit_layers
+        )
+        self.final_head = ActionHead(d, nn.Identity())  # behind backbone.norm
+
+    @property
+    def num_layers(self) -> int:
+        return self.config.text.num_hidden_layers
+
+    @property
+    def seq_len(self) -> int:
+        return self.config.num_patches + 2 + HISTORY
+
+    def prepare(self, obs: Mapping) -> tuple[Tensor, Tensor]:
+        """Habitat observations (batched, numpy or torch) -> (pixels, prompt ids)."""
+        missing = [k for k in ("rgb", "depth", "objectgoal", "prev_actions") if k not in obs]
+        if missing:
+            raise EdgeNavError(f"observation lacks {missing} (keys: {sorted(obs)})")
+        rgb = _as_batch(obs["rgb"], torch.uint8)
+        if rgb.dim() == 3:  # one unbatched observation
+            obs = {k: np.asarray(v)[None] for k, v in obs.items()}
+            rgb = _as_batch(obs["rgb"], torch.uint8)
+        depth = _as_batch(obs["depth"], torch.float32)
+        if rgb.dim() != 4 or rgb.shape[-1] != 3 or depth.shape[:3] != rgb.shape[:3]:
+            raise EdgeNavError(f"rgb {list(rgb.shape)} / depth {list(depth.shape)}: need BxHxWx3/1")
+        vision = self.config.vision[0]
+        pixels = frame_pixels(rgb, depth, vision.image_size, vision.num_channels)
+        ids = prompt_ids(
+            _as_batch(obs["objectgoal"], torch.int64),
+            _as_batch(obs["prev_actions"], torch.int64),
+            self.config.text.vocab_size,
+        )
+        return pixels.to(self._dtype), ids
+
+    @property
+    def _dtype(self) -> torch.dtype:
+        return self.backbone.norm.weight.dtype
+
+    def _segments(self) -> list[tuple[int, int]]:
+        """Decoder layer ranges [start, end) between consecutive decision points."""
+        bounds = [0, *self.exit_layers, self.num_layers]
+        return list(zip(bounds, bounds[1:], strict=False))
+
+    def _head(self, k: int, hidden: Tensor) -> Tensor:
+        last = hidden[:, -1]
+        if k < len(self.exits):
+            return self.exits[k](last)
+        return self.final_head(self.backbone.norm(last))
+
+    def forward(self, pixels: Tensor, input_ids: Tensor) -> Tensor:
+        """Full depth, every head: logits [B, K + 1, 4] (exits in order, then final)."""
+        h = self.embed(pixels, input_ids)
+        cos, sin = self.backbone.rope(h.shape[1], 0, 1, h.dtype)
+        logits = []
+        for k, (start, end) in enumerate(self._segments()):
+            h, _ = self.backbone.run_layers(h, cos, sin, start, end)
+            logits.append(self._head(k, h))
+        return torch.stack(logits, 1)
+
+    @torch.no_grad()
+    def act(self, obs: Mapping | tuple[Tensor, Tensor], policy: ExitPolicy) -> PolicyStep:
+        """One KV-free step for a batch; samples that exit leave the batch, so the layers after
+        their exit are never run for them (and not at all once every sample has exited)."""
+        pixels, ids = self.prepare(obs) if isinstance(obs, Mapping) else obs
+        h = self.embed(pixels, ids)
+        cos, sin = self.backbone.rope(h.shape[1], 0, 1, h.dtype)
+        log = DecisionLog(h.shape[0], [*self.exit_layers, self.num_layers])
+        alive, prev = torch.arange(h.shape[0]), None
+        for k, (start, end) in enumerate(self._segments()):
+            h, _ = self.backbone.run_layers(h, cos, sin, start, end)
+            logits = self._head(k, h)
+            keep = log.record(policy, k, alive, logits, prev)
+            if not keep.any():
+                break
+            if not keep.all():
+                h = h[keep]
+            alive, prev = alive[keep], logits[keep]
+        return log.result()
+
+
+def build_lam(
+    arch: str | VLAConfig = "nano",
+    exit_layers: Sequence[int] = DEFAULT_EXIT_LAYERS,
+    seed: int = 0,
+    device: str | torch.device = "cpu",
+) -> NavLAM:
+    """A freshly initialised LAM (seeded); on ``meta`` for 7B-scale weightless export."""
+    cfg = load_arch(arch) if isinstance(arch, str) else arch
+    if not isinstance(cfg, VLAConfig):
+        raise EdgeNavError(f"arch {cfg.name!r} is a language model, the LAM needs a VLA config")
+    with torch.random.fork_rng(), torch.device(device):
+        torch.manual_seed(seed)  # nn.Module init draws from the (forked) global generator
+        return NavLAM(cfg, exit_layers).eval()
+
+
+def random_observations(cfg: VLAConfig, batch: int, seed: int = 0, hw=(120, 160)) -> dict:
+    """Env-shaped observations (Habitat keys and dtypes) for tests and calibration."""
+    rng = np.random.default_rng(seed)
+    h, w = hw
+    return {
+        "rgb": rng.integers(0, 256, (batch, h, w, 3), dtype=np.uint8),
+        "depth": rng.random((batch, h, w, 1), dtype=np.float32),
+        "objectgoal": rng.integers(0, NUM_CATEGORIES, (batch, 1), dtype=np.int64),
+        "prev_actions": rng.integers(-1, 4, (batch, HISTORY), dtype=np.int64),
+    }

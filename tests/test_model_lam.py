@@ -1,0 +1,134 @@
+"""The navigation LAM: inputs, heads, and early exit that really skips the later layers."""
+
+import math
+import statistics
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from edgenav.errors import EdgeNavError
+from edgenav.model.exits import entropy
+from edgenav.model.lam import HISTORY, build_lam, prompt_ids, random_observations
+from edgenav.model.policies import make_policy, run_offline
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """One intra-op thread: two xdist workers on two loaded cores would oversubscribe."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def lam():
+    return build_lam("nano")
+
+
+@pytest.fixture(scope="module")
+def batch(lam):
+    return lam.prepare(random_observations(lam.config, 8, seed=1))
+
+
+def count_layer_calls(lam, fn):
+    calls = [0] * lam.num_layers
+    hooks = [
+        layer.register_forward_hook(lambda *_, i=i: calls.__setitem__(i, calls[i] + 1))
+        for i, layer in enumerate(lam.backbone.layers)
+    ]
+    try:
+        fn()
+    finally:
+        for h in hooks:
+            h.remove()
+    return calls
+
+
+def test_exit_at_6_runs_layers_1_to_6_only(lam, batch):
+    exit6 = make_policy("dee", tau=math.log(4))
+    calls = count_layer_calls(lam, lambda: lam.act(batch, exit6))
+    assert calls == [1] * 6 + [0] * 26
+    calls = count_layer_calls(lam, lambda: lam.act(batch, make_policy("none")))
+    assert calls == [1] * 32
+
+
+def test_exit_at_6_wall_time_well_under_half(lam):
+    """Medians of interleaved repetitions (a loaded 2-core machine is noisy)."""
+    x = lam.prepare(random_observations(lam.config, 1))
+    policies = {"full": make_policy("none"), "exit6": make_policy("dee", tau=math.log(4))}
+    times = {k: [] for k in policies}
+    for _ in range(15):
+        for name, policy in policies.items():
+            t0 = time.perf_counter()
+            lam.act(x, policy)
+            times[name].append(time.perf_counter() - t0)
+    ratio = statistics.median(times["exit6"]) / statistics.median(times["full"])
+    assert ratio < 0.4, f"exit-6 / full-depth wall time = {ratio:.2f}"
+
+
+def test_online_exits_match_offline_replay(lam, batch):
+    """Shrinking the batch as samples exit gives exactly the decisions on full-depth logits."""
+    with torch.no_grad():
+        heads = lam(*batch)
+    tau = float(entropy(heads[:, 0]).median())  # about half exit at layer 6
+    policy = make_policy("dee", tau=tau)
+    online, offline = lam.act(batch, policy), run_offline(policy, heads, lam.exit_layers, 32)
+    assert len(set(online.exit_layer.tolist())) >= 2
+    assert torch.equal(online.exit_layer, offline.exit_layer)
+    assert torch.equal(online.action, offline.action)
+    assert torch.allclose(online.logits, offline.logits, atol=1e-5)
+    torch.testing.assert_close(
+        online.entropies, offline.entropies, equal_nan=True, atol=1e-5, rtol=0
+    )
+
+
+def test_batch_equals_single_steps(lam):
+    obs = random_observations(lam.config, 4, seed=2)
+    together = lam.act(lam.prepare(obs), make_policy("none"))
+    for i in range(4):
+        one = lam.act({k: v[i] for k, v in obs.items()}, make_policy("none"))  # unbatched obs
+        assert one.action.item() == together.action[i].item()
+        assert torch.allclose(one.logits[0], together.logits[i], atol=1e-4)
+
+
+def test_inputs_shape_and_tokens(lam, batch):
+    pixels, ids = batch
+    assert pixels.shape == (8, 4, 64, 64) and -1.0 <= pixels.min() and pixels.max() <= 1.0
+    assert ids.shape == (8, 2 + HISTORY) and lam.seq_len == 64 + 2 + HISTORY
+    ids = prompt_ids(torch.tensor([[5]]), torch.tensor([[-1, 0, 1, 3]]), 256)
+    assert ids.tolist() == [[1, 250, 255, 251, 252, 254]]  # BOS, sofa, none, STOP, FWD, RIGHT
+    goal_changes = lam.prepare(
+        {**random_observations(lam.config, 1), "objectgoal": np.array([[2]])}
+    )
+    assert goal_changes[1][0, 1] == 256 - 11 + 2
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ({"objectgoal": np.array([[7]])}, "objectgoal"),
+        ({"prev_actions": np.array([[0, 1, 5, 2]])}, "prev_actions"),
+        ({"prev_actions": np.array([[0, 1]])}, "entries per step"),
+        ({"rgb": np.zeros((1, 120, 160), np.uint8)}, "rgb"),
+    ],
+)
+def test_bad_observations(lam, change, message):
+    with pytest.raises(EdgeNavError, match=message):
+        lam.prepare({**random_observations(lam.config, 1), **change})
+
+
+def test_exit_layer_beyond_depth():
+    with pytest.raises(EdgeNavError, match=r"exit layer\(s\) \[33\] outside 1..31"):
+        build_lam("nano", exit_layers=(6, 12, 33))
+
+
+def test_configurable_exits_and_seeded_init():
+    a = build_lam("nano", exit_layers=(4, 8), seed=3)
+    b = build_lam("nano", exit_layers=(4, 8), seed=3)
+    assert len(a.exits) == 2 and a.exit_layers == (4, 8)
+    assert all(torch.equal(p, q) for p, q in zip(a.parameters(), b.parameters(), strict=True))
+    x = a.prepare(random_observations(a.config, 2))
+    assert a.act(x, make_policy("dee", tau=math.log(4))).exit_layer.tolist() == [4, 4]
