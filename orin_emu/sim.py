@@ -99,6 +99,7 @@ class Units:
     kernel_names: tuple[str, ...]
     kernel_segments: tuple[str, ...]
     kernel_layers: tuple[int | None, ...]
+    unit_labels: tuple[str, ...]  # what each enqueue is, for traces
     energy_j: float  # GPU dynamic energy of the chunk
     flops: float
 
@@ -212,6 +213,7 @@ class ChunkPricer:
     def _build(self, chunk: Chunk, clock: float, share: float) -> Units:
         rt, scale = self.runtime, self.cpu_scale * 1e-6
         cpu, gpu, k_unit, k_time, names, segs, layers = [], [], [], [], [], [], []
+        labels: list[str] = []
         energy = flops = 0.0
         for p in chunk.passes:
             table, launched = self._table(p)
@@ -228,6 +230,8 @@ class ChunkPricer:
                 per_gpu = list(times)
                 owner = np.arange(len(ks))
             base = len(cpu)
+            where = p.segment if p.layer is None else f"{p.segment} L{p.layer}"
+            labels += [where] if rt.whole_segment else [f"{where} {k.name}" for k in ks]
             cpu += [c * scale for c in per_op]
             gpu += per_gpu
             for i in np.flatnonzero(launched):
@@ -245,6 +249,7 @@ class ChunkPricer:
             tuple(names),
             tuple(segs),
             tuple(layers),
+            tuple(labels),
             energy,
             flops,
         )
@@ -485,7 +490,7 @@ class Simulator:
             yield env.timeout(host)
         for unit, cpu in enumerate(units.cpu_s):
             dur = cpu * slowdown * jitter
-            rec.trace.append(("cpu", "enqueue", env.now, dur, {"unit": unit, **tag}))
+            rec.trace.append(("cpu", f"enqueue {units.unit_labels[unit]}", env.now, dur, tag))
             yield env.timeout(dur)
             queue.put(unit)
         yield drained
