@@ -65,7 +65,7 @@ def test_double_quant_absmax_and_forward_exact():
     with torch.no_grad():
         y = model.q_proj(x)
         y2 = model.q_proj(x)  # second forward: no in-place repack changed anything
-    ref = x @ qw.dequantize().T
+    ref = x @ qw.dequantize().T + model.q_proj.bias
     assert torch.allclose(y, ref, atol=1e-5) and torch.equal(y, y2)
     assert torch.equal(nf4_weight(model.q_proj).packed, qw.packed)
     rel = (qw.dequantize() - w).norm() / w.norm()
