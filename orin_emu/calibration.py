@@ -57,9 +57,17 @@ def calibration_points() -> dict[str, dict[str, Any]]:
     }
 
 
+def split_id(point_id: str) -> tuple[str, str]:
+    """("nx16-soak", "power_w") for "nx16-soak.power_w"; ids themselves may contain dots."""
+    if point_id in calibration_points():
+        return point_id, ""
+    base, _, key = point_id.rpartition(".")
+    return (base, key) if base else (point_id, "")
+
+
 def measured(point_id: str) -> float | tuple[float, float]:
     """Measured value of a point; "id.key" selects one field of a dict-valued point."""
-    base, _, key = point_id.partition(".")
+    base, key = split_id(point_id)
     points = calibration_points()
     if base not in points:
         raise EmuError(f"unknown calibration point '{base}'; allowed: {', '.join(points)}")
@@ -98,7 +106,8 @@ def calibration_report(ids: list[str] | None = None) -> list[dict[str, Any]]:
         if pid not in POINTS:
             raise EmuError(f"no predictor registered for '{pid}'; registered: {', '.join(POINTS)}")
         meas, pred = measured(pid), float(POINTS[pid]())
-        unit = calibration_points()[pid.partition(".")[0]].get("unit", pid.partition(".")[2])
+        base, key = split_id(pid)
+        unit = calibration_points()[base].get("unit", key)
         rows.append(
             {
                 "id": pid,

@@ -1,0 +1,179 @@
+"""Profiles: every built-in loads, numbers match orin.md, and bad files give one-line errors."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from orin_emu.errors import EmuError
+from orin_emu.profile import PROFILES_DIR, list_profiles, load_profile
+
+AGX64 = PROFILES_DIR / "jetson-agx-orin-64gb.toml"
+BUILTIN = [
+    "jetson-agx-orin-32gb",
+    "jetson-agx-orin-64gb",
+    "jetson-orin-nano-8gb",
+    "jetson-orin-nx-16gb",
+]
+
+
+def test_list_profiles_has_the_four_modules():
+    assert list_profiles() == BUILTIN
+
+
+@pytest.mark.parametrize("name", BUILTIN)
+def test_every_profile_loads_and_every_number_has_a_source(name):
+    p = load_profile(name)
+    assert p.name == name
+    assert p.mode().name == p.default_power_mode
+    for mode in p.power_modes.values():
+        assert mode.sm_online == 2 * mode.tpc_online <= p.sm_count
+        assert mode.gpu_clock_steps_mhz[-1] == mode.gpu_max_mhz
+        assert list(mode.gpu_clock_steps_mhz) == sorted(mode.gpu_clock_steps_mhz)
+        assert mode.cpu_cores_online <= p.cpu_cores
+    # every numeric entry went through the {value|fitted, source} form
+    assert all(s.strip() for s in p.sources.values())
+    assert len(p.sources) >= 30 + 6 * len(p.power_modes)
+
+
+def test_agx64_matches_orin_md():
+    p = load_profile("jetson-agx-orin-64gb")
+    maxn = p.mode("MAXN")
+    assert (maxn.sm_online, maxn.gpu_max_mhz) == (16, 1300)
+    assert maxn.dram_bw_gbs == pytest.approx(204.7, abs=0.05)  # 3199 MHz x 2 x 256 / 8
+    assert p.mode("15W").dram_bw_gbs == pytest.approx(136.5, abs=0.05)
+    fp16_tflops = p.flops_per_sm_per_clock["fp16"] * maxn.sm_online * maxn.gpu_max_mhz * 1e6 / 1e12
+    assert fp16_tflops == pytest.approx(42.7, rel=0.01)
+    int8_tops = p.flops_per_sm_per_clock["int8"] * 16 * 1.3e9 / 1e12
+    assert int8_tops == pytest.approx(171 / 2, rel=0.01)  # dense = sparse / 2
+    fp32 = p.flops_per_sm_per_clock["fp32"] * 16 * 1.3e9 / 1e12
+    assert fp32 == pytest.approx(5.3, rel=0.01)
+    assert p.l2_bytes == 4 * 2**20 and p.dram_gb == 64 and p.cpu_cores == 12
+    assert [m.cpu_cores_online for m in p.power_modes.values()] == [12, 12, 8, 4]
+    assert list(p.power_modes) == ["MAXN", "50W", "30W", "15W"]
+
+
+@pytest.mark.parametrize(("mode", "sparse_tops"), [("50W", 109), ("30W", 41)])
+def test_agx64_mode_int8_matches_published_sparse_tops(mode, sparse_tops):
+    p = load_profile("jetson-agx-orin-64gb")
+    m = p.mode(mode)
+    tops = 2 * p.flops_per_sm_per_clock["int8"] * m.sm_online * m.gpu_max_mhz * 1e6 / 1e12
+    assert tops == pytest.approx(sparse_tops, rel=0.05)
+
+
+def test_small_modules_match_orin_md():
+    nx, nano, agx32 = (
+        load_profile(f"jetson-{n}") for n in ("orin-nx-16gb", "orin-nano-8gb", "agx-orin-32gb")
+    )
+    assert nx.mode("MAXN_SUPER").gpu_max_mhz == 1173
+    assert nx.mode("MAXN_SUPER").dram_bw_gbs == pytest.approx(102.4, abs=0.1)
+    assert set(nx.power_modes) == {"15W", "25W", "MAXN", "40W", "MAXN_SUPER"}
+    assert nano.mode("15W").dram_bw_gbs == pytest.approx(68.3, abs=0.1)
+    assert nano.mode("MAXN_SUPER").gpu_max_mhz == 1020
+    assert set(nano.power_modes) == {"15W", "25W", "MAXN_SUPER"}
+    assert agx32.mode("MAXN").sm_online == 14 and agx32.mode("MAXN").gpu_max_mhz == 930
+    assert nx.l2_bytes == nano.l2_bytes == 2 * 2**20
+
+
+def test_unknown_power_mode_lists_allowed():
+    with pytest.raises(EmuError) as e:
+        load_profile("jetson-agx-orin-64gb").mode("25W")
+    msg = str(e.value)
+    assert "25W" in msg and "MAXN, 50W, 30W, 15W" in msg and str(AGX64) in msg
+
+
+def test_unknown_profile_name_lists_allowed():
+    with pytest.raises(EmuError, match="jetson-orin-nx-16gb"):
+        load_profile("jetson-xavier")
+
+
+def test_user_profile_path_loads(tmp_path):
+    path = tmp_path / "mine.toml"
+    path.write_text(AGX64.read_text().replace('name = "jetson-agx-orin-64gb"', 'name = "mine"'))
+    assert load_profile(str(path)).name == "mine"
+
+
+def _edit(text: str, old: str, new: str) -> str:
+    assert old in text, old
+    return text.replace(old, new, 1)
+
+
+BASE = AGX64.read_text()
+CASES = {
+    "unknown key": (_edit(BASE, "sm_count =", "sm_cnt ="), "gpu.sm_cnt", "allowed"),
+    "unknown top table": (BASE + "\n[gpus]\n", "gpus", "allowed"),
+    "missing field": (
+        _edit(BASE, "dram_bus_bits", "# dram_bus_bits"),
+        "memory.dram_bus_bits",
+        "missing",
+    ),
+    "missing source": (
+        _edit(
+            BASE,
+            'cores = { value = 12, source = "orin.md modules table: 12x Cortex-A78AE" }',
+            "cores = { value = 12 }",
+        ),
+        "cpu.cores.source",
+        "missing",
+    ),
+    "wrong type": (
+        _edit(BASE, "sm_count = { value = 16", 'sm_count = { value = "16"'),
+        "gpu.sm_count",
+        "integer",
+    ),
+    "plain number": (
+        _edit(
+            BASE,
+            'l2_bytes = { value = 4194304, source = "orin.md modules table: GPU L2 4 MB" }',
+            "l2_bytes = 4194304",
+        ),
+        "gpu.l2_bytes",
+        "inline table",
+    ),
+    "out of range": (
+        _edit(BASE, "ambient_c = { value = 25.0", "ambient_c = { value = 250.0"),
+        "thermal.ambient_c",
+        "allowed: -40 to 85",
+    ),
+    "mode out of range": (
+        _edit(BASE, "tpc_online = { value = 8", "tpc_online = { value = 9"),
+        "power_modes.MAXN.tpc_online",
+        "allowed",
+    ),
+    "ladder not ascending": (
+        _edit(BASE, "[306, 408,", "[408, 306,"),
+        "gpu.clock_ladder_mhz",
+        "ascending",
+    ),
+    "unknown default mode": (
+        _edit(BASE, 'default_power_mode = "MAXN"', 'default_power_mode = "MAX"'),
+        "default_power_mode",
+        "MAXN, 50W",
+    ),
+    "bad cooling": (
+        _edit(BASE, 'default_cooling = "fan"', 'default_cooling = "water"'),
+        "thermal.default_cooling",
+        "fan, passive",
+    ),
+    "bad TOML": (BASE[:3000], "", "malformed TOML"),
+    "unknown fitted key": (
+        _edit(BASE, '"agx32.pj_per_flop_fp16"', '"agx99.pj"'),
+        "power.pj_per_flop_fp16.fitted",
+        "allowed",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_bad_profile_gives_one_line_error_naming_file_and_key(case, tmp_path: Path):
+    text, key, what = CASES[case]
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(EmuError) as e:
+        load_profile(str(path))
+    msg = str(e.value)
+    assert "\n" not in msg
+    assert str(path) in msg
+    assert not key or f"'{key}'" in msg
+    assert what in msg
