@@ -1,1 +1,109 @@
-"""pytest plugin: latency budgets for emulated Jetson runs (filled in by the simulation work)."""
+"""pytest plugin: latency and memory budgets for emulated Jetson runs, in a user's own tests.
+
+Two ways in (the plugin loads through the ``pytest11`` entry point ``orin_budget``):
+
+* the ``orin_emulate`` fixture: ``orin_emulate(model, profile=..., workload=..., **options)``
+  returns the run's summary dict (the same object as ``edgenav emulate --json``);
+* the marker ``@pytest.mark.orin_budget(model=..., p95_ms=50, profile="jetson-orin-nx-16gb")``:
+  after the test body passes, the plugin emulates the run and fails the test with one line per
+  exceeded budget.
+
+``model`` is a segment folder / ``manifest.json`` (``edgenav export`` writes one) or an ONNX
+file. Budgets: ``mean_ms``, ``p50_ms``, ``p95_ms``, ``p99_ms``, ``max_ms``, ``peak_memory_gb``,
+``energy_mj_per_step``; other keywords are emulator options (``SIM_OPTIONS``, ``WORKLOAD_OPTIONS``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from orin_emu.errors import EmuError
+
+LATENCY_BUDGETS = ("mean", "p50", "p95", "p99", "max")
+OTHER_BUDGETS = ("peak_memory_gb", "energy_mj_per_step")
+SIM_OPTIONS = ("power_mode", "runtime", "precision", "nf4_kernel", "cpu_load", "ambient_c",
+               "cooling", "clock_cap", "thermal", "period_ms", "seed")  # fmt: skip
+WORKLOAD_OPTIONS = ("steps", "prompt_tokens", "new_tokens", "exit_layers", "exit_probs",
+                    "depth_trace")  # fmt: skip
+
+
+def _load(model):
+    if not isinstance(model, str | Path):
+        return model  # already a SegmentedModel (or anything with its interface)
+    from orin_emu.segments import SegmentedModel
+
+    path = Path(model)
+    return SegmentedModel.from_onnx(path) if path.suffix == ".onnx" else SegmentedModel.load(path)
+
+
+def emulate_summary(
+    model, *, profile: str = "jetson-agx-orin-64gb", workload: str = "nav-step", **options
+) -> dict:
+    """Emulate and return the summary dict; unknown option names are an EmuError."""
+    from orin_emu.profile import load_profile
+    from orin_emu.sim import SimConfig, run_workload
+    from orin_emu.workload import WorkloadOptions
+
+    unknown = set(options) - set(SIM_OPTIONS) - set(WORKLOAD_OPTIONS)
+    if unknown:
+        raise EmuError(
+            f"orin_emulate: unknown option(s) {sorted(unknown)}; allowed: "
+            f"{', '.join(SIM_OPTIONS + WORKLOAD_OPTIONS)}"
+        )
+    sim = {k: v for k, v in options.items() if k in SIM_OPTIONS}
+    wl = {k: tuple(v) if isinstance(v, list) else v for k, v in options.items()
+          if k in WORKLOAD_OPTIONS}  # fmt: skip
+    wl.setdefault("steps", 200)
+    cfg = SimConfig(profile=load_profile(profile), **sim)
+    opts = WorkloadOptions(seed=cfg.seed, **wl)
+    return run_workload(_load(model), workload, opts, cfg).summary()
+
+
+def budget_failures(summary: dict, budgets: dict[str, float]) -> list[str]:
+    """One message per budget the run exceeds."""
+    failures = []
+    for key, limit in budgets.items():
+        got = summary["latency_ms"][key[:-3]] if key.endswith("_ms") else summary[key]
+        if got > limit:
+            failures.append(f"{key}: emulated {got:.3f} > budget {limit}")
+    return failures
+
+
+def _split(kwargs: dict) -> tuple[dict, dict]:
+    names = {f"{k}_ms" for k in LATENCY_BUDGETS} | set(OTHER_BUDGETS)
+    budgets = {k: float(v) for k, v in kwargs.items() if k in names}
+    if not budgets:
+        raise EmuError(f"orin_budget: give at least one budget of {', '.join(sorted(names))}")
+    return budgets, {k: v for k, v in kwargs.items() if k not in names}
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    config.addinivalue_line(
+        "markers",
+        "orin_budget(model, p95_ms=..., profile=..., **options): fail the test when the "
+        "emulated Jetson run exceeds a latency/memory/energy budget",
+    )
+
+
+@pytest.fixture
+def orin_emulate():
+    """``orin_emulate(model, profile=..., workload=..., **options) -> summary dict``."""
+    return emulate_summary
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_call(item: pytest.Item):
+    result = yield  # the test body raised: nothing to check
+    marker = item.get_closest_marker("orin_budget")
+    if marker is None:
+        return result
+    budgets, options = _split(dict(marker.kwargs))
+    model = marker.args[0] if marker.args else options.pop("model", None)
+    if model is None:
+        raise EmuError("orin_budget: pass the model (segment folder, manifest or .onnx)")
+    failures = budget_failures(emulate_summary(model, **options), budgets)
+    if failures:
+        pytest.fail("orin_budget exceeded: " + "; ".join(failures), pytrace=False)
+    return result

@@ -38,7 +38,7 @@ from orin_emu.power import Activity, ThermalModel, module_power_w
 from orin_emu.profile import Profile
 from orin_emu.report import RunResult
 from orin_emu.runtime import Runtime, cpu_scale, get_runtime
-from orin_emu.workload import Chunk, Pass, StepPlan
+from orin_emu.workload import Chunk, Pass, StepPlan, WorkloadOptions, build_plan
 
 BURST_MS = 100.0  # assumption: bursty co-located work (perception/SLAM) at ~10 Hz granularity
 BG_DRAM_GBS_PER_CORE = 4.0  # assumption: mixed CPU work, ~1/4 of an A78AE core's stream bandwidth
@@ -85,6 +85,13 @@ class SimConfig:
             raise EmuError(f"--period-ms {self.period_ms}: must be in (0, 3600000]")
         if self.ambient_c is not None and not -40.0 <= self.ambient_c <= 85.0:
             raise EmuError(f"--ambient-c {self.ambient_c}: must be in [-40, 85] C")
+        coolings = self.profile.thermal.r_c_per_w
+        if self.cooling is not None and self.cooling not in coolings:
+            raise EmuError(
+                f"--cooling {self.cooling!r}: unknown for {self.profile.name}; "
+                f"allowed: {', '.join(coolings)}"
+            )
+        self.profile.mode(self.power_mode)  # unknown power mode: EmuError naming the allowed
 
 
 @dataclass(frozen=True)
@@ -588,3 +595,17 @@ def emulate(
         }
         write_trace(trace_out, rec.trace, meta)
     return result
+
+
+def run_workload(
+    model,
+    workload: str,
+    opts: WorkloadOptions,
+    cfg: SimConfig,
+    *,
+    trace_out: str | None = None,
+    inputs: dict | None = None,
+) -> RunResult:
+    """Plan the named workload (with the runtime's per-token host cost) and emulate it."""
+    plan = build_plan(workload, model, opts, token_us=get_runtime(cfg.runtime).token_us)
+    return emulate(model, plan, cfg, trace_out=trace_out, inputs=inputs)

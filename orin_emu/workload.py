@@ -312,8 +312,8 @@ WORKLOADS: dict[str, Callable[..., StepPlan]] = {
 }
 
 
-def check_options(opts: WorkloadOptions, num_layers: int) -> None:
-    """Range checks that need no graph: one-line errors naming the option."""
+def check_options(opts: WorkloadOptions, num_layers: int | None = None) -> None:
+    """Range checks (the depth bound only once ``num_layers`` is known): one-line errors."""
     if not 1 <= opts.steps <= 10_000_000:
         raise EmuError(f"--steps {opts.steps}: must be in 1..10000000")
     for flag, value, hi in (
@@ -323,9 +323,12 @@ def check_options(opts: WorkloadOptions, num_layers: int) -> None:
         if value is not None and not 1 <= value <= hi:
             raise EmuError(f"{flag} {value}: must be in 1..{hi}")
     exits = list(opts.exit_layers)
-    if exits != sorted(set(exits)) or any(not 1 <= e < num_layers for e in exits):
+    if exits != sorted(set(exits)) or any(e < 1 for e in exits):
+        raise EmuError(f"--exit-layers {exits}: need strictly increasing layers >= 1")
+    if num_layers is not None and exits and exits[-1] >= num_layers:
         raise EmuError(
-            f"--exit-layers {exits}: need strictly increasing layers in 1..{num_layers - 1}"
+            f"--exit-layers {exits}: exit layer {exits[-1]} is not inside the "
+            f"model's depth (exits must be in 1..{num_layers - 1})"
         )
     if opts.depth_trace:
         if opts.exit_probs:

@@ -15,7 +15,6 @@ import os
 from pathlib import Path
 
 from edgenav.errors import EdgeNavError
-from orin_emu.errors import EmuError
 from orin_emu.report import RunResult
 
 PRECISIONS = ("fp16", "w8a8", "w8a16", "w4a16", "nf4")
@@ -152,8 +151,8 @@ def run(args: argparse.Namespace) -> RunResult:
     """Build the plan and the config from parsed arguments and emulate (shared with tests)."""
     from orin_emu.profile import load_profile
     from orin_emu.runtime import get_runtime
-    from orin_emu.sim import SimConfig, emulate
-    from orin_emu.workload import WorkloadOptions, build_plan
+    from orin_emu.sim import SimConfig, run_workload
+    from orin_emu.workload import WorkloadOptions, check_options
 
     if args.workload == "single-pass" and not args.onnx:
         raise EdgeNavError("--workload single-pass needs --onnx PATH (one forward of a graph)")
@@ -161,11 +160,6 @@ def run(args: argparse.Namespace) -> RunResult:
         raise EdgeNavError("--exit-probs needs --exit-layers")
     profile = load_profile(args.profile)
     mode = profile.mode(args.power_mode)
-    if args.cooling is not None and args.cooling not in profile.thermal.r_c_per_w:
-        allowed = ", ".join(profile.thermal.r_c_per_w)
-        raise EmuError(
-            f"--cooling {args.cooling!r}: unknown for {profile.name}; allowed: {allowed}"
-        )
     runtime = get_runtime(args.runtime)
     cfg = SimConfig(
         profile=profile,
@@ -181,7 +175,6 @@ def run(args: argparse.Namespace) -> RunResult:
         period_ms=args.period_ms,
         seed=args.seed,
     )
-    model = load_model(args)
     opts = WorkloadOptions(
         steps=args.steps,
         prompt_tokens=args.prompt_tokens,
@@ -191,10 +184,10 @@ def run(args: argparse.Namespace) -> RunResult:
         depth_trace=args.depth_trace,
         seed=args.seed,
     )
-    plan = build_plan(args.workload, model, opts, token_us=runtime.token_us)
-    return emulate(
-        model, plan, cfg, trace_out=args.trace_out, inputs=inputs_echo(args, model, mode.name)
-    )
+    check_options(opts)  # before the (slow, cached) export
+    model = load_model(args)
+    echo = inputs_echo(args, model, mode.name)
+    return run_workload(model, args.workload, opts, cfg, trace_out=args.trace_out, inputs=echo)
 
 
 def _main(args: argparse.Namespace) -> int:

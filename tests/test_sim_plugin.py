@@ -1,0 +1,55 @@
+"""The orin_budget pytest plugin, exercised through pytester on the synthetic model."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import orin_emu.sim  # noqa: F401  (import numpy/simpy once: pytester's inline runs unload new modules)
+
+pytest_plugins = ["pytester"]
+
+HEADER = f"""
+import sys
+sys.path.insert(0, {str(Path(__file__).parent)!r})
+import pytest
+from test_sim_fakes import FakeModel
+MODEL = FakeModel(layers=8, exits=(2, 4, 6))
+OPTS = dict(steps=50, exit_layers=(2, 4, 6), exit_probs=(0.5, 0.2, 0.1), thermal=False)
+"""
+
+
+def test_budget_marker_passes_and_fails(pytester):
+    pytester.makepyfile(
+        HEADER
+        + """
+@pytest.mark.orin_budget(MODEL, p95_ms=10_000, peak_memory_gb=64, **OPTS)
+def test_generous():
+    pass
+
+@pytest.mark.orin_budget(MODEL, p95_ms=1e-6, profile="jetson-orin-nx-16gb", **OPTS)
+def test_tight():
+    pass
+"""
+    )
+    result = pytester.runpytest("-p", "no:cacheprovider")
+    result.assert_outcomes(passed=1, failed=1)
+    result.stdout.fnmatch_lines(["*orin_budget exceeded: p95_ms: emulated * > budget 1e-06*"])
+
+
+def test_fixture_returns_the_summary(pytester):
+    pytester.makepyfile(
+        HEADER
+        + """
+def test_compare(orin_emulate):
+    agx = orin_emulate(MODEL, profile="jetson-agx-orin-64gb", **OPTS)
+    nano = orin_emulate(MODEL, profile="jetson-orin-nano-8gb", **OPTS)
+    assert set(agx) >= {"latency_ms", "peak_memory_gb", "energy_mj_per_step", "exit_ratio"}
+    assert nano["latency_ms"]["p95"] > agx["latency_ms"]["p95"]
+
+def test_unknown_option(orin_emulate):
+    with pytest.raises(ValueError, match="unknown option"):
+        orin_emulate(MODEL, warp_drive=True)
+"""
+    )
+    result = pytester.runpytest("-p", "no:cacheprovider")
+    result.assert_outcomes(passed=2)
