@@ -259,7 +259,9 @@ _CONSUMED = frozenset(
 def _rope(raw: dict, where: str) -> tuple[dict, dict]:
     """Split HF rope fields (old ``rope_theta``/``rope_scaling`` or v5 ``rope_parameters``)."""
     params = raw.get("rope_parameters") or {}
-    scaling = raw.get("rope_scaling") or (params if params.get("rope_type") != "default" else None)
+    scaling = raw.get("rope_scaling") or (
+        params if params.get("rope_type", "default") != "default" else None
+    )
     extra = {}
     if "rope_theta" not in raw and "rope_theta" in params:
         extra["rope_theta"] = _typed(f"{where}: rope_theta", params["rope_theta"], "float")

@@ -1,0 +1,434 @@
+"""Export an architecture as segment graphs + manifest.json (the ``orin_emu/manifest.py`` format).
+
+Segments: ``vision`` (VLA only: encoders + projector, pixels [1, C, H, W] -> tokens),
+``embed`` (token ids [1, seq] -> hidden), ``decoder`` (one layer: hidden [1, seq, d], cos/sin
+[1, seq, head_dim], past_key/past_value [1, n_kv, past, head_dim] -> hidden, present key/value)
+and ``lm_head`` (final norm + vocabulary projection of the last token).
+
+Weightless (the default, for 7B-scale configs): modules and inputs live on the ``meta`` device,
+the graphs declare every weight as a graph input with its shape but hold no data, and ONE decoder
+graph stands for all layers (``layers: [1..L]``). With ``weightless=False`` the graphs carry
+real weights (random-initialised from ``seed`` unless ``model=`` is given) and every layer gets
+its own graph, so onnxruntime reproduces the torch model.
+
+Extension points (used by edgenav.model for exit/action heads and by edgenav.quant):
+
+* ``extra_segments(ctx) -> list[Segment]``: more graphs (exit heads, final head) built from the
+  same ``ExportContext`` (the model being exported, its device and dtype, example-input maker).
+* ``post_process(onnx_model, segment) -> onnx_model``: runs on each shape-inferred graph before
+  it is saved, e.g. to replace MatMuls by MatMulBnb4 / MatMulNBits.
+* ``model=``: export this (trained, quantized ...) model instead of a freshly built one.
+
+Re-export is skipped when ``out_dir`` already holds the export of the same config, options and
+exporter code (a content hash kept next to the manifest); with hooks or a given model, pass
+``cache_key`` to opt into that cache (callables and weights cannot be hashed reliably).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import logging
+import os
+import tempfile
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import onnx
+import torch
+from torch import Tensor, nn
+from tqdm import tqdm
+
+from edgenav.arch.config import ArchConfig, LlamaConfig, VLAConfig, load_arch, to_dict
+from edgenav.arch.llama import LlamaBackbone, LlamaForCausalLM
+from edgenav.arch.vla import PrismaticVLA
+from edgenav.errors import EdgeNavError
+from orin_emu.onnx_trace import ACTIVATION_INPUTS_KEY, SEGMENT_KEY
+
+FORMAT = "orin-emu-segments/1"
+PRECISIONS = ("fp16", "w8a8", "w8a16", "w4a16", "nf4")  # the stored formats orin_emu prices
+DEFAULT_PROMPT = {"vla": 24, "llm": 128}  # example prompt lengths (the emulator rebinds seq)
+EXAMPLE_PAST = 4  # traced cache length; not 0/1, which torch.export would specialise on
+KEY_FILE = ".export-key"
+_CODE = [Path(__file__), *Path(__file__).resolve().parents[1].joinpath("arch").glob("*.py")]
+
+
+@dataclass
+class Segment:
+    """One graph: a module, example inputs (in forward's order), and its manifest entry.
+
+    ``module=None`` reuses the graph of an earlier segment with the same ``onnx`` file (several
+    instances of one template, e.g. exit heads of the same shape).
+    """
+
+    name: str
+    role: str
+    module: nn.Module | None
+    inputs: dict[str, Tensor] = field(default_factory=dict)
+    outputs: tuple[str, ...] = ()
+    dynamic: dict[str, dict[int, str]] = field(default_factory=dict)  # input -> {axis: dim}
+    fields: dict = field(default_factory=dict)  # extra manifest keys: layers, after_layer, ...
+    onnx: str | None = None  # file name; default "<name>.onnx"
+    params: int | None = None  # default: the module's parameter count
+
+    @property
+    def file(self) -> str:
+        return self.onnx or f"{self.name}.onnx"
+
+
+@dataclass(frozen=True)
+class ExportContext:
+    """What hooks get: the model being exported and how to make matching example inputs."""
+
+    config: ArchConfig
+    model: nn.Module
+    device: torch.device
+    dtype: torch.dtype
+    tokens: dict[str, int]
+    weightless: bool
+
+    @property
+    def text(self) -> LlamaConfig:
+        return self.config if isinstance(self.config, LlamaConfig) else self.config.text
+
+    @property
+    def backbone(self) -> LlamaBackbone:
+        """``model.backbone`` (PrismaticVLA) or ``model.model`` (LlamaForCausalLM)."""
+        return self.model.backbone if hasattr(self.model, "backbone") else self.model.model
+
+    @property
+    def seq(self) -> int:
+        return sum(self.tokens.values())
+
+    def tensor(self, *shape: int, dtype: torch.dtype | None = None) -> Tensor:
+        """An example input (random when weighted, so exported graphs can be checked)."""
+        dtype = dtype or self.dtype
+        if self.weightless:
+            return torch.empty(shape, dtype=dtype, device=self.device)
+        if not dtype.is_floating_point:
+            return torch.zeros(shape, dtype=dtype)
+        return torch.randn(shape, generator=torch.Generator().manual_seed(0)).to(dtype)
+
+
+SegmentFn = Callable[[ExportContext], list[Segment]]
+PostProcess = Callable[[onnx.ModelProto, Segment], onnx.ModelProto]
+
+
+# ----------------------------------------------------------------------------- segments
+
+
+class VisionSegment(nn.Module):
+    """The VLA's encoders + projector only (so the graph holds no backbone weights)."""
+
+    def __init__(self, vla: PrismaticVLA):
+        super().__init__()
+        self.vision, self.projector = vla.vision, vla.projector
+
+    def forward(self, pixels: Tensor) -> Tensor:
+        return PrismaticVLA.vision_tokens(self, pixels)  # uses only .vision and .projector
+
+
+class LMHeadSegment(nn.Module):
+    """Final norm + vocabulary projection of the last position: hidden [B, T, d] -> [B, V]."""
+
+    def __init__(self, norm: nn.Module, lm_head: nn.Linear):
+        super().__init__()
+        self.norm, self.lm_head = norm, lm_head
+
+    def forward(self, hidden: Tensor) -> Tensor:
+        return self.lm_head(self.norm(hidden[:, -1]))
+
+
+def vision_segments(ctx: ExportContext) -> list[Segment]:
+    if not isinstance(ctx.config, VLAConfig):
+        return []
+    v = ctx.config.vision[0]
+    pixels = ctx.tensor(1, v.num_channels, v.image_size, v.image_size)
+    return [Segment("vision", "vision", VisionSegment(ctx.model), {"pixels": pixels},
+                    ("vision_tokens",))]  # fmt: skip
+
+
+def backbone_segments(ctx: ExportContext) -> list[Segment]:
+    """embed, decoder layer(s) and lm_head of the Llama backbone."""
+    cfg, bb, seq = ctx.text, ctx.backbone, ctx.seq
+    ids = ctx.tensor(1, seq, dtype=torch.int64)
+    hidden = ctx.tensor(1, seq, cfg.hidden_size)
+    past = ctx.tensor(1, cfg.num_key_value_heads, EXAMPLE_PAST, cfg.head_dim)
+    cos, sin = (ctx.tensor(1, seq, cfg.head_dim) for _ in range(2))
+    dec_inputs = {"hidden": hidden, "cos": cos, "sin": sin, "past_key": past, "past_value": past}
+    dec_dynamic = {"hidden": {1: "seq"}, "cos": {1: "seq"}, "sin": {1: "seq"},
+                   "past_key": {2: "past"}, "past_value": {2: "past"}}  # fmt: skip
+    dec_outputs = ("hidden_out", "present_key", "present_value")
+    n = cfg.num_hidden_layers
+    # Weightless: one template for every layer; weighted: each layer has its own weights.
+    groups = [list(range(1, n + 1))] if ctx.weightless else [[i] for i in range(1, n + 1)]
+    decoders = [
+        Segment("decoder" if ctx.weightless else f"decoder_{g[0]}", "decoder",
+                bb.layers[g[0] - 1], dec_inputs, dec_outputs, dec_dynamic, {"layers": g})
+        for g in groups
+    ]  # fmt: skip
+    lm_head = ctx.model.lm_head
+    tied = {"shares_weights_with": "embed"} if cfg.tie_word_embeddings else {}
+    return [
+        Segment("embed", "embed", bb.embed_tokens, {"input_ids": ids}, ("hidden",),
+                {"input_ids": {1: "seq"}}),
+        *decoders,
+        Segment("lm_head", "lm_head", LMHeadSegment(bb.norm, lm_head), {"hidden": hidden},
+                ("logits",), {"hidden": {1: "seq"}}, tied),
+    ]  # fmt: skip
+
+
+# ----------------------------------------------------------------------------- export
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.chmod(tmp, 0o644)  # mkstemp makes files private; these are ordinary outputs
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def _dynamic_shapes(seg: Segment) -> tuple | None:
+    if not seg.dynamic:
+        return None
+    dims = {name: torch.export.Dim(name) for axes in seg.dynamic.values() for name in axes.values()}
+    return tuple(
+        {axis: dims[d] for axis, d in seg.dynamic.get(name, {}).items()} or None
+        for name in seg.inputs
+    )
+
+
+def _normalise_dims(model: onnx.ModelProto) -> None:
+    """One spelling for derived dims ("seq + past" and "past + seq" are the same length)."""
+    values = [*model.graph.input, *model.graph.output, *model.graph.value_info]
+    for v in values:
+        for d in v.type.tensor_type.shape.dim:
+            if d.dim_param == "seq + past":
+                d.dim_param = "past + seq"
+
+
+@contextlib.contextmanager
+def _quiet_exporter():
+    """Silence the exporter's deprecation chatter and its 'torchvision not installed' notes."""
+    log = logging.getLogger("torch.onnx._internal.exporter._registration")
+    level = log.level
+    log.setLevel(logging.ERROR)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FutureWarning)
+            warnings.filterwarnings("ignore", message=".*axis name", category=UserWarning)
+            warnings.filterwarnings(
+                "ignore", message=".*create_rename_mapping", category=UserWarning
+            )
+            yield
+    finally:
+        log.setLevel(level)
+
+
+def trace_graph(seg: Segment, weightless: bool) -> onnx.ModelProto:
+    """torch.export one segment to ONNX and shape-infer every intermediate."""
+    with tempfile.TemporaryDirectory() as tmp, _quiet_exporter():
+        program = torch.onnx.export(
+            seg.module.eval(),
+            tuple(seg.inputs.values()),
+            dynamo=True,
+            optimize=False,
+            input_names=list(seg.inputs),
+            output_names=list(seg.outputs),
+            dynamic_shapes=_dynamic_shapes(seg),
+            verbose=False,
+        )
+        raw = Path(tmp) / "graph.onnx"
+        keep = {"include_initializers": not weightless, "keep_initializers_as_inputs": weightless}
+        program.save(raw, **keep)
+        model = onnx.load(raw)
+    _normalise_dims(model)
+    return onnx.shape_inference.infer_shapes(model, strict_mode=True, data_prop=True)
+
+
+def _signature(seg: Segment) -> tuple:
+    """Segments with equal signatures compute the same function of their weights."""
+    params = tuple((k, tuple(v.shape), v.dtype) for k, v in seg.module.state_dict().items())
+    inputs = tuple((k, tuple(v.shape), v.dtype) for k, v in seg.inputs.items())
+    return type(seg.module), seg.role, params, inputs, seg.outputs, repr(seg.dynamic)
+
+
+def with_weights(template: onnx.ModelProto, module: nn.Module) -> onnx.ModelProto:
+    """A copy of ``template`` whose initializers hold ``module``'s weights (same names)."""
+    model = onnx.ModelProto()
+    model.CopyFrom(template)
+    state = module.state_dict()
+    for init in model.graph.initializer:
+        if init.name in state:
+            arr = state[init.name].detach().cpu().numpy()
+            init.CopyFrom(onnx.numpy_helper.from_array(arr, init.name))
+    return model
+
+
+def _tag(model: onnx.ModelProto, seg: Segment) -> None:
+    """Tell orin_emu which graph inputs are activations (the rest are weights) and the segment."""
+    props = {p.key: p.value for p in model.metadata_props}
+    props |= {ACTIVATION_INPUTS_KEY: ",".join(seg.inputs), SEGMENT_KEY: seg.name}
+    del model.metadata_props[:]
+    onnx.helper.set_model_props(model, props)
+
+
+def _export_all(segments, out: Path, weightless: bool, post_process: PostProcess | None):
+    """Trace each distinct graph once; same-structure segments reuse it with their weights."""
+    templates: dict[tuple, onnx.ModelProto] = {}
+    exported: set[str] = set()
+    for seg in tqdm(segments, desc="export segments", disable=None, leave=False):
+        if seg.module is None or seg.file in exported:
+            continue
+        sig = _signature(seg)
+        with torch.no_grad():
+            if sig not in templates:
+                templates[sig] = trace_graph(seg, weightless)
+            model = with_weights(templates[sig], seg.module)
+        _tag(model, seg)
+        if post_process is not None:
+            model = post_process(model, seg)
+        _atomic_write(out / seg.file, model.SerializeToString())
+        exported.add(seg.file)
+
+
+def _param_count(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())  # parameters() yields tied weights once
+
+
+def _export_key(cfg: ArchConfig, options: dict) -> str:
+    code = hashlib.sha256(b"".join(p.read_bytes() for p in sorted(_CODE)))
+    blob = json.dumps({"config": to_dict(cfg), "options": options, "torch": torch.__version__,
+                       "code": code.hexdigest()}, sort_keys=True, default=str)  # fmt: skip
+    return hashlib.sha256(blob.encode()).hexdigest()
+
+
+def _is_cached(out: Path, key: str) -> bool:
+    try:
+        manifest = json.loads((out / "manifest.json").read_text())
+        held = (out / KEY_FILE).read_text().strip()
+    except (FileNotFoundError, json.JSONDecodeError):
+        return False
+    files = {s["onnx"] for s in manifest.get("segments", [])}
+    return held == key and all((out / f).is_file() for f in files)
+
+
+def _build_model(cfg: ArchConfig, weightless: bool, dtype: torch.dtype, seed: int) -> nn.Module:
+    cls = PrismaticVLA if isinstance(cfg, VLAConfig) else LlamaForCausalLM
+    if weightless:
+        with torch.device("meta"):
+            return cls(cfg).to(dtype)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return cls(cfg).to(dtype)
+
+
+def _tokens(cfg: ArchConfig, tokens: dict | None) -> dict[str, int]:
+    kind = "vla" if isinstance(cfg, VLAConfig) else "llm"
+    out = {"vision": cfg.num_patches} if kind == "vla" else {}
+    out["prompt"] = DEFAULT_PROMPT[kind]
+    for name, n in (tokens or {}).items():
+        if not isinstance(n, int) or isinstance(n, bool) or not 1 <= n <= 1_000_000:
+            raise EdgeNavError(f"tokens[{name!r}]={n!r} must be an integer in 1..1000000")
+        if name == "vision" and n != out.get("vision"):
+            raise EdgeNavError(f"tokens['vision']={n}: this arch makes {out.get('vision', 0)}")
+        out[name] = n
+    return out
+
+
+def export_segments(
+    arch: str | Path | ArchConfig,
+    out_dir: str | Path,
+    *,
+    precision: str = "fp16",
+    weightless: bool = True,
+    tokens: dict[str, int] | None = None,
+    model: nn.Module | None = None,
+    dtype: torch.dtype | None = None,
+    variant: str = "base",
+    exit_layers: tuple[int, ...] = (),
+    extra_segments: SegmentFn | None = None,
+    post_process: PostProcess | None = None,
+    cache_key: str | None = None,
+    seed: int = 0,
+) -> Path:
+    """Write ``out_dir/<segment>.onnx`` + ``manifest.json``; returns the manifest path.
+
+    ``dtype`` defaults to float16 when weightless (what a Jetson runs) and float32 otherwise
+    (what onnxruntime's CPU kernels run). ``precision`` is the stored weight format the manifest
+    declares (orin_emu re-prices plain MatMul weights in it); see the module docstring for hooks.
+    """
+    cfg = arch if isinstance(arch, LlamaConfig | VLAConfig) else load_arch(arch)
+    if precision not in PRECISIONS:
+        raise EdgeNavError(f"precision {precision!r} is not one of {', '.join(PRECISIONS)}")
+    n_layers = (cfg if isinstance(cfg, LlamaConfig) else cfg.text).num_hidden_layers
+    bad = [e for e in exit_layers if not 1 <= e < n_layers]
+    if bad:
+        raise EdgeNavError(f"exit layer {bad[0]} outside 1..{n_layers - 1}")
+    dtype = dtype or (torch.float16 if weightless else torch.float32)
+    tok = _tokens(cfg, tokens)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    hooked = model is not None or extra_segments is not None or post_process is not None
+    key = None
+    if cache_key is not None or not hooked:
+        options = {"precision": precision, "weightless": weightless, "tokens": tok, "seed": seed,
+                   "dtype": str(dtype), "variant": variant, "exit_layers": list(exit_layers),
+                   "cache_key": cache_key}  # fmt: skip
+        key = _export_key(cfg, options)
+        if _is_cached(out, key):
+            return out / "manifest.json"
+    (out / KEY_FILE).unlink(missing_ok=True)  # a half-written export must not look cached
+
+    if model is None:
+        model = _build_model(cfg, weightless, dtype, seed)
+    device = torch.device("meta") if weightless else torch.device("cpu")
+    ctx = ExportContext(cfg, model, device, dtype, tok, weightless)
+    segments = vision_segments(ctx) + backbone_segments(ctx)
+    segments += extra_segments(ctx) if extra_segments else []
+
+    entries = _entries(segments)
+    _export_all(segments, out, weightless, post_process)
+    manifest = {
+        "format": FORMAT,
+        "model": cfg.name,
+        "variant": variant,
+        "precision": precision,
+        "num_layers": n_layers,
+        "exit_layers": sorted(exit_layers),
+        "tokens": tok,
+        "segments": entries,
+    }
+    _atomic_write(out / "manifest.json", (json.dumps(manifest, indent=2) + "\n").encode())
+    if key is not None:
+        _atomic_write(out / KEY_FILE, key.encode())
+    return out / "manifest.json"
+
+
+def _entries(segments: list[Segment]) -> list[dict]:
+    """Manifest entries; checks names are unique and shared files have an exporting segment."""
+    owners = {}
+    for seg in segments:
+        if seg.module is not None:
+            owners.setdefault(seg.file, seg)
+    names = [s.name for s in segments]
+    dup = next((n for n in names if names.count(n) > 1), None)
+    if dup is not None:
+        raise EdgeNavError(f"segment name {dup!r} appears twice")
+    entries = []
+    for seg in segments:
+        if seg.file not in owners:
+            raise EdgeNavError(f"segment {seg.name!r}: no segment with a module exports {seg.file}")
+        params = seg.params if seg.params is not None else _param_count(owners[seg.file].module)
+        entries.append({"name": seg.name, "role": seg.role, "onnx": seg.file, **seg.fields,
+                        "params": params})  # fmt: skip
+    return entries
