@@ -1,0 +1,87 @@
+"""Peak memory: liveness over the kernel order, KV cache, weights per instance, and the sum."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import pytest
+from test_sim_fakes import WEIGHT_BYTES, FakeModel
+
+from orin_emu.ir import Kernel, TensorUse
+from orin_emu.memory import activation_peak, kv_outputs
+from orin_emu.profile import load_profile
+from orin_emu.runtime import get_runtime
+from orin_emu.sim import ChunkPricer, plan_memory
+from orin_emu.workload import WorkloadOptions, build_plan
+
+
+def _t(name, nbytes, shape=(1, 1, 1)):
+    return TensorUse(name, shape, "float16", nbytes)
+
+
+def _k(name, ins, outs):
+    return Kernel(name, "elementwise", 0.0, 0.0, 0.0, 0.0, inputs=tuple(ins), outputs=tuple(outs))
+
+
+def test_liveness_frees_after_last_reader_and_carries_results():
+    x, a, b, c = _t("x", 10), _t("a", 100), _t("b", 200), _t("c", 50)
+    chain = [_k("k1", [x], [a]), _k("k2", [a], [b]), _k("k3", [b], [c])]
+    assert activation_peak([chain], [False]) == 300  # a and b alive together at k2
+    d = _t("d", 400)
+    nxt = [_k("k4", [_t("c", 50)], [d])]
+    assert activation_peak([chain, nxt], [False, False]) == 450  # c lives through the next pass
+    kv = [_k("attn", [a], [_t("y", 8), _t("present_key", 1000, (1, 2, 3, 4))])]
+    assert [t.name for t in kv_outputs(kv)] == ["present_key"]
+    assert activation_peak([kv], [True]) == 8  # the cache is not an activation
+
+
+@pytest.mark.parametrize("precision", ["fp16", "nf4"])
+def test_peak_memory_decomposition_adds_up(precision):
+    profile = load_profile("jetson-agx-orin-64gb")
+    model = FakeModel(layers=8, d=512, exits=(2, 4, 6), vision_tokens=64, prompt=8)
+    plan = build_plan(
+        "nav-step",
+        model,
+        WorkloadOptions(steps=4, exit_layers=(2, 4, 6), exit_probs=(0.2, 0.2, 0.2)),
+    )
+    pricer = ChunkPricer(
+        model, plan, profile, profile.mode(), get_runtime("tensorrt"), precision, "bnb"
+    )
+    mem = plan_memory(model, plan, pricer, profile)
+    d, seq = 512, 64 + 8
+    layer_w = (3 * d * d + d * d + 4 * d * d + 4 * d * d) * WEIGHT_BYTES[precision]
+    assert mem.weights_by_segment["decoder"] == pytest.approx(8 * layer_w, abs=16)
+    assert "lm_head" not in mem.weights_by_segment  # nav-step never runs the LM head
+    assert mem.kv_cache_bytes == 8 * 2 * (8 * seq * (d // 8) * 2)  # layers x (K, V)
+    assert mem.runtime_bytes == int(profile.cuda_reserved_gb * 1e9)
+    assert (
+        0
+        < mem.activations_bytes
+        < sum(
+            t.nbytes
+            for c in plan.chunks
+            for p in c.passes
+            for k in pricer.kernels(p)
+            for t in k.outputs
+        )
+    )
+    total = mem.weights_bytes + mem.activations_bytes + mem.kv_cache_bytes + mem.runtime_bytes
+    assert mem.total_bytes == total and mem.fits
+    small = replace(profile, dram_gb=profile.os_reserved_gb + profile.cuda_reserved_gb + 0.001)
+    assert not plan_memory(model, plan, pricer, small).fits
+
+
+def test_kv_cache_grows_with_generated_tokens():
+    profile = load_profile("jetson-agx-orin-64gb")
+    model = FakeModel()
+    sizes = []
+    for new in (4, 40):
+        plan = build_plan(
+            "llm-decode", model, WorkloadOptions(steps=1, prompt_tokens=16, new_tokens=new)
+        )
+        pricer = ChunkPricer(
+            model, plan, profile, profile.mode(), get_runtime("mlc"), "w4a16", "bnb"
+        )
+        sizes.append(plan_memory(model, plan, pricer, profile).kv_cache_bytes)
+    per_token = 8 * 2 * 8 * 64 * 2  # layers x (K, V) x heads x head_dim x fp16
+    assert sizes[1] - sizes[0] == 36 * per_token

@@ -1,0 +1,88 @@
+"""Workload plans: chunk structure, depth traces and option validation (one-line errors)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from test_sim_fakes import FakeModel
+
+from orin_emu.errors import EmuError
+from orin_emu.workload import WorkloadOptions, build_plan, read_depth_trace
+
+MODEL = FakeModel(layers=8, exits=(2, 4, 6))
+
+
+def test_nav_step_chunks_end_at_exits_and_heads():
+    plan = build_plan(
+        "nav-step",
+        MODEL,
+        WorkloadOptions(steps=10, exit_layers=(2, 4, 6), exit_probs=(0.1, 0.1, 0.1)),
+    )
+    assert len(plan.chunks) == 4 and plan.route_layers == (2, 4, 6, 8)
+    first = [p.segment for p in plan.chunks[0].passes]
+    assert first == ["vision", "embed", "decoder", "decoder", "exit_2"]
+    assert [p.layer for p in plan.chunks[3].passes if p.layer] == [7, 8]
+    assert plan.chunks[3].passes[-1].segment == "final"
+    assert plan.routes[1] == (0, 1)
+
+
+def test_depth_trace_drives_the_routes(tmp_path):
+    trace = tmp_path / "depth.txt"
+    trace.write_text("2\n8\n# a comment\n\n4\n6\n")
+    plan = build_plan("nav-step", MODEL, WorkloadOptions(steps=6, depth_trace=str(trace)))
+    assert list(np.asarray(plan.route_layers)[plan.step_routes]) == [2, 8, 4, 6, 2, 8]
+
+
+@pytest.mark.parametrize(
+    "text, where",
+    [("2\nx\n", ":2:"), ("2\n9\n", ":2:"), ("0\n", ":1:"), ("", "no steps"), ("2.5\n", ":1:")],
+)
+def test_malformed_depth_trace_is_one_line(tmp_path, text, where):
+    trace = tmp_path / "depth.txt"
+    trace.write_text(text)
+    with pytest.raises(EmuError, match=where) as err:
+        read_depth_trace(trace, 8)
+    assert "\n" not in str(err.value)
+
+
+def test_depth_trace_layer_that_is_no_exit(tmp_path):
+    trace = tmp_path / "depth.txt"
+    trace.write_text("3\n")
+    with pytest.raises(EmuError, match=r"exit layer\(s\) \[3\]"):
+        build_plan(
+            "nav-step",
+            MODEL,
+            WorkloadOptions(steps=2, depth_trace=str(trace), exit_layers=(2, 4, 6)),
+        )
+
+
+@pytest.mark.parametrize(
+    "opts, match",
+    [
+        (dict(exit_layers=(2, 9), exit_probs=(0.1, 0.1)), "not inside the model's depth"),
+        (dict(exit_layers=(4, 2), exit_probs=(0.1, 0.1)), "strictly increasing"),
+        (dict(exit_layers=(2, 4), exit_probs=(0.7, 0.5)), "summing to <= 1"),
+        (dict(exit_layers=(2, 4), exit_probs=(0.1,)), "1 values for 2"),
+        (dict(exit_layers=(2,), exit_probs=(-0.1,)), "each in"),
+        (dict(steps=0), "--steps"),
+        (dict(new_tokens=-3), "--new-tokens"),
+        (dict(exit_layers=(3,), exit_probs=(0.2,)), "no exit head after layer 3"),
+    ],
+)
+def test_bad_options(opts, match):
+    with pytest.raises(EmuError, match=match):
+        build_plan("nav-step", MODEL, WorkloadOptions(**opts))
+
+
+def test_unknown_workload_and_exits_on_decode():
+    with pytest.raises(EmuError, match="unknown workload 'chat'"):
+        build_plan("chat", MODEL, WorkloadOptions())
+    with pytest.raises(EmuError, match="apply to nav-step"):
+        build_plan("llm-decode", MODEL, WorkloadOptions(exit_layers=(2,), exit_probs=(0.5,)))
+
+
+def test_decode_plan_grows_the_cache():
+    plan = build_plan("llm-decode", MODEL, WorkloadOptions(steps=1, prompt_tokens=10, new_tokens=5))
+    assert [c.decode_tokens for c in plan.chunks] == [0, 1, 1, 1, 1]
+    assert [c.passes[1].past for c in plan.chunks[1:]] == [10, 11, 12, 13]
+    assert plan.chunks[0].prefill_tokens == 10
