@@ -371,7 +371,7 @@ def _trace_node(node, idx, shapes, const, folded, needed, segment, label) -> OpN
     outs = tuple(
         _tensor(o, shapes, const, name, label)
         for o in node.output
-        if o and (o in needed or o in shapes)
+        if o and o in needed  # unused optional outputs (e.g. LayerNorm's mean) are not written
     )
     view = ops.NodeView(
         name,

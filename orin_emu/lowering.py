@@ -1,0 +1,456 @@
+"""Trace -> kernels: weight re-pricing per precision, and fusion that models each runtime.
+
+``reprice_weights`` turns the plain MatMul/Gemm/Conv weights of a trace into a stored format
+(a graph that already holds quantized operators is priced as it is). ``lower`` groups nodes into
+the kernels a runtime launches:
+
+* ``tensorrt``: pointwise epilogues (bias, activation, residual add, quantize, layout copies)
+  fuse into their producer, pointwise+reduction chains (decomposed RMSNorm/softmax) into one
+  kernel, QK^T-softmax-PV into one fused attention kernel, DequantizeLinear folds into the INT8
+  GEMM that reads it, a KV Concat onto a graph input appends in place; views are free.
+* ``mlc``: TVM's operator fusion follows the same rules, with 4-bit dequantize always inside
+  the GEMM (MLC generates its own kernels; bitsandbytes is not involved).
+* ``torch-eager``: no fusion, every non-view node is one kernel.
+
+NF4 (bitsandbytes, ``nf4_kernel="bnb"``): one token (M == 1) runs the fused 4-bit GEMV on the
+packed weight; more tokens dequantize to an FP16 copy (read 0.5 B/param + absmax, write
+2 B/param) and run an FP16 GEMM on it (read 2 B/param). ``nf4_kernel="fused"`` models a runtime
+that dequantizes inside the GEMM. Bytes after fusion: tensors between fused nodes never touch
+DRAM; a kernel reads its external inputs once and writes what others (or the caller) read.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+from orin_emu.errors import EmuError
+from orin_emu.ir import Kernel, OpNode, TensorUse
+
+PRECISIONS = ("fp16", "w8a8", "w8a16", "w4a16", "nf4")
+RUNTIMES = ("tensorrt", "torch-eager", "mlc")
+NF4_KERNELS = ("bnb", "fused")
+QUANTIZED_OPS = {
+    "MatMulBnb4",
+    "MatMulNBits",
+    "MatMulInteger",
+    "MatMulIntegerToFloat",
+    "DynamicQuantizeMatMul",
+    "QuantizeLinear",
+    "DequantizeLinear",
+    "DynamicQuantizeLinear",
+}
+ANCHORS = {"gemm", "conv", "attention"}
+REDUCTIONS = {"reduce", "norm", "softmax"}
+POINTWISE = {"elementwise", "quant", "copy"}
+LAYOUT_OPS = {"Transpose", "Expand"}  # fused attention reads Q/K/V in any layout, GQA natively
+W4_GROUP = 128  # w4a16: one FP16 scale per 128 weights along K (AWQ/GPTQ default group)
+NF4_BLOCK, NF4_BLOCK2 = 64, 256  # bitsandbytes blocksize and the double-quant block of absmax
+LAUNCH_CLASS = {"gemm": "gemm", "conv": "gemm", "attention": "attention"}
+_FLOAT = {"float32", "float64", "bfloat16", "float16"}
+
+
+def _check(name: str, value: str, allowed: Sequence[str]) -> None:
+    if value not in allowed:
+        raise EmuError(f"unknown {name} {value!r}; allowed: {', '.join(allowed)}")
+
+
+# ---------------------------------------------------------------- precision
+def _fp16(t: TensorUse) -> TensorUse:
+    if t.dtype not in _FLOAT or t.dtype == "float16":
+        return t
+    return dataclasses.replace(t, dtype="float16", nbytes=math.ceil(t.nbytes * 2 / _size(t)))
+
+
+def _size(t: TensorUse) -> float:
+    return {"float64": 8.0, "float32": 4.0, "bfloat16": 2.0}[t.dtype]
+
+
+def _stored(name: str, shape: tuple[int, ...], dtype: str, nbytes: float) -> TensorUse:
+    return TensorUse(name, shape, dtype, math.ceil(nbytes), True)
+
+
+def weight_format(w: TensorUse, n: int, k: int, precision: str, double_quant: bool):
+    """The TensorUses that store weight ``w`` ([K, N] or [N, K], N*K params) in ``precision``."""
+    params = math.prod(w.shape)
+    if precision == "fp16":
+        return (w,)
+    if precision in ("w8a8", "w8a16"):  # per-output-channel scale: FP32 for TRT INT8, FP16 else
+        scale = 4 if precision == "w8a8" else 2
+        return (
+            _stored(w.name, w.shape, "int8", params),
+            _stored(f"{w.name}.scale", (n,), "float32" if scale == 4 else "float16", n * scale),
+        )
+    if precision == "w4a16":
+        groups = n * math.ceil(k / W4_GROUP)
+        return (
+            _stored(w.name, w.shape, "int4", params / 2),
+            _stored(f"{w.name}.scale", (groups,), "float16", groups * 2),
+        )
+    blocks = math.ceil(params / NF4_BLOCK)
+    packed = _stored(w.name, w.shape, "nf4", params / 2)
+    if not double_quant:
+        return packed, _stored(f"{w.name}.absmax", (blocks,), "float32", blocks * 4)
+    blocks2 = math.ceil(blocks / NF4_BLOCK2)  # 8-bit absmax per block + FP32 absmax per 256
+    return (
+        packed,
+        _stored(f"{w.name}.absmax", (blocks,), "uint8", blocks),
+        _stored(f"{w.name}.absmax2", (blocks2,), "float32", blocks2 * 4),
+    )
+
+
+def reprice_weights(
+    nodes: Sequence[OpNode], precision: str, *, double_quant: bool = True
+) -> list[OpNode]:
+    """Store every plain GEMM/Conv weight in ``precision``; activations become FP16.
+
+    4-bit formats apply to MatMul/Gemm weights only (bitsandbytes and weight-only 4-bit kernels
+    handle linear layers; a conv patch embedding stays FP16, INT8 formats cover convs too).
+    w8a8 also quantizes each GEMM's activation input once (a ``quant`` node the fused runtimes
+    fold into the producer). A trace that already holds quantized operators keeps its weights.
+    """
+    _check("precision", precision, PRECISIONS)
+    prequantized = any(n.op_type in QUANTIZED_OPS for n in nodes)
+    nodes = [_to_fp16(n, weights=not prequantized) for n in nodes]
+    if prequantized or precision == "fp16":
+        return nodes
+    out: list[OpNode] = []
+    quantized: dict[str, TensorUse] = {}
+    for node in nodes:
+        w = _plain_weight(node)
+        if w is None or (precision in ("w4a16", "nf4") and node.kind == "conv"):
+            out.append(node)
+            continue
+        _, n, k = node.gemm_mnk
+        fmt = weight_format(w, n, k, precision, double_quant)
+        ins = [t for t in node.inputs if t.name != w.name]
+        compute = node.compute_dtype
+        if precision == "w8a8":
+            x = ins[0]
+            if x.name not in quantized:
+                quantized[x.name] = _quantize_node(x, node, out)
+            ins[0], compute = quantized[x.name], "int8"
+        out.append(
+            dataclasses.replace(node, inputs=(ins[0], *fmt, *ins[1:]), compute_dtype=compute)
+        )
+    return out
+
+
+def _to_fp16(node: OpNode, weights: bool) -> OpNode:
+    """FP16 activations (the emulated GPU's datapath); weights too unless already quantized."""
+
+    def conv(t: TensorUse) -> TensorUse:
+        return _fp16(t) if weights or not t.is_weight else t
+
+    return dataclasses.replace(
+        node,
+        inputs=tuple(conv(t) for t in node.inputs),
+        outputs=tuple(conv(t) for t in node.outputs),
+        compute_dtype="fp16" if node.compute_dtype == "fp32" else node.compute_dtype,
+    )
+
+
+def _plain_weight(node: OpNode) -> TensorUse | None:
+    """The weight operand of a MatMul/Gemm/Conv node (B or W), if it is a float weight."""
+    if node.kind not in ("gemm", "conv") or node.gemm_mnk is None or len(node.inputs) < 2:
+        return None
+    w = node.inputs[1]
+    return w if w.is_weight and w.dtype in _FLOAT and len(w.shape) >= 2 else None
+
+
+def _quantize_node(x: TensorUse, consumer: OpNode, out: list[OpNode]) -> TensorUse:
+    q = TensorUse(f"{x.name}.q", x.shape, "int8", math.prod(x.shape))
+    out.append(
+        OpNode(
+            f"{x.name}.quantize",
+            "QuantizeLinear",
+            "",
+            "quant",
+            2.0 * math.prod(x.shape),
+            (x,),
+            (q,),
+            "fp32",
+            consumer.segment,
+            consumer.layer,
+        )
+    )
+    return q
+
+
+# ---------------------------------------------------------------- lowering
+@dataclass
+class _Unit:
+    """A node (or a strategy-expanded part of one) as the fusion pass sees it."""
+
+    node: OpNode
+    index: int
+    group: int = -1
+    consumers: set[int] = field(default_factory=set)
+
+
+def lower(nodes: Sequence[OpNode], runtime: str, nf4_kernel: str = "bnb") -> list[Kernel]:
+    """Kernels ``runtime`` launches for the trace, in execution order (views are dropped)."""
+    _check("runtime", runtime, RUNTIMES)
+    _check("nf4_kernel", nf4_kernel, NF4_KERNELS)
+    fused = runtime != "torch-eager"
+    split_nf4 = nf4_kernel == "bnb" and runtime != "mlc"
+    units = _units(nodes, fused, split_nf4)
+    producers = {t.name: u.index for u in units for t in u.node.outputs}
+    for u in units:
+        for t in u.node.inputs:
+            if t.name in producers:
+                units[producers[t.name]].consumers.add(u.index)
+    groups = _fuse(units, producers) if fused else [[u.index] for u in units]
+    return [_kernel([units[i] for i in g], producers, fused) for g in groups]
+
+
+def _units(nodes: Sequence[OpNode], fused: bool, split_nf4: bool) -> list[_Unit]:
+    alias: dict[str, str] = {}
+    dq_inputs: dict[str, tuple[TensorUse, ...]] = {}
+    out: list[OpNode] = []
+    reader_kinds: dict[str, set[str]] = {}
+    for node in nodes:
+        for t in node.inputs:
+            reader_kinds.setdefault(t.name, set()).add(node.kind)
+    for node in nodes:
+        node = _rename(node, alias)
+        if node.kind == "view":
+            if node.inputs and node.outputs and not node.inputs[0].is_weight:
+                alias[node.outputs[0].name] = node.inputs[0].name
+            continue
+        readers = reader_kinds.get(node.outputs[0].name, set()) if node.outputs else set()
+        if fused and node.op_type == "DequantizeLinear" and readers and readers <= {"gemm", "conv"}:
+            dq_inputs[node.outputs[0].name] = node.inputs  # folded into the INT8/W8 GEMM
+            continue
+        if fused and any(t.name in dq_inputs for t in node.inputs):
+            node = _fold_dequant(node, dq_inputs)
+        out.extend(_nf4_split(node) if split_nf4 and _is_nf4(node) else (node,))
+    return [_Unit(n, i) for i, n in enumerate(out)]
+
+
+def _rename(node: OpNode, alias: dict[str, str]) -> OpNode:
+    if not any(t.name in alias for t in node.inputs):
+        return node
+    ins = tuple(
+        dataclasses.replace(t, name=alias[t.name]) if t.name in alias else t for t in node.inputs
+    )
+    return dataclasses.replace(node, inputs=ins)
+
+
+def _fold_dequant(node: OpNode, dq_inputs: dict[str, tuple[TensorUse, ...]]) -> OpNode:
+    """The GEMM reads the quantized tensors themselves; INT8 math when both operands are."""
+    ins: list[TensorUse] = []
+    for t in node.inputs:
+        ins.extend(dq_inputs.get(t.name, (t,)))
+    both = all(t.name in dq_inputs for t in node.inputs[:2])
+    return dataclasses.replace(
+        node, inputs=tuple(ins), compute_dtype="int8" if both else node.compute_dtype
+    )
+
+
+def _is_nf4(node: OpNode) -> bool:
+    return node.kind == "gemm" and (
+        node.op_type == "MatMulBnb4" or any(t.dtype == "nf4" for t in node.inputs)
+    )
+
+
+def _nf4_split(node: OpNode) -> tuple[OpNode, ...]:
+    """bitsandbytes for M > 1: dequantize to FP16, then an FP16 GEMM (M == 1: fused GEMV)."""
+    m, n, k = node.gemm_mnk
+    if m <= 1:
+        return (node,)
+    stored = tuple(t for t in node.inputs if t.is_weight)
+    packed = stored[0]
+    fp16 = TensorUse(f"{packed.name}.fp16", (n, k), "float16", 2 * n * k, False)
+    dequant = OpNode(
+        f"{node.name}.dequantize",
+        "dequantize_4bit",
+        "bitsandbytes",
+        "dequant",
+        2.0 * n * k,
+        stored,
+        (fp16,),
+        "fp16",
+        node.segment,
+        node.layer,
+    )
+    acts = tuple(t for t in node.inputs if not t.is_weight)
+    gemm = dataclasses.replace(
+        node, inputs=(acts[0], dataclasses.replace(fp16, is_weight=True), *acts[1:])
+    )
+    return dequant, gemm
+
+
+# ---- fusion
+def _fuse(units: list[_Unit], producers: dict[str, int]) -> list[list[int]]:
+    members: dict[int, list[int]] = {}
+    for group in _attention_groups(units, producers):
+        _assign(units, members, group)
+    for u in units:
+        if u.group >= 0:
+            continue
+        merge = _mergeable(u, units, members, producers)
+        _assign(units, members, [i for g in merge for i in members.pop(g)] + [u.index])
+    return sorted((sorted(g) for g in members.values()), key=max)
+
+
+def _assign(units: list[_Unit], members: dict[int, list[int]], group: list[int]) -> None:
+    gid = min(group)
+    members[gid] = group
+    for i in group:
+        units[i].group = gid
+
+
+def _role(units: list[_Unit], group: list[int]) -> str:
+    kinds = {units[i].node.kind for i in group}
+    if kinds & ANCHORS:
+        return "anchor"
+    if kinds & REDUCTIONS:
+        return "reduce"
+    return "pointwise" if kinds <= POINTWISE else "opaque"
+
+
+def _mergeable(u: _Unit, units, members, producers) -> list[int]:
+    """Producer groups ``u`` fuses into: each must feed nothing but its own members and ``u``."""
+    kind = u.node.kind
+    if kind in ANCHORS or not (kind in POINTWISE or kind in REDUCTIONS):
+        return []
+    candidates = []
+    for t in u.node.inputs:
+        p = producers.get(t.name)
+        if p is None or units[p].group in candidates or units[p].group < 0:
+            continue
+        g = units[p].group
+        inside = set(members[g]) | {u.index}
+        if all(c in inside for i in members[g] for c in units[i].consumers):
+            candidates.append(g)
+    roles = {g: _role(units, members[g]) for g in candidates}
+    if kind in REDUCTIONS:  # prologue: pointwise or row-reduction chains, never after a GEMM
+        return [g for g in candidates if roles[g] in ("pointwise", "reduce")]
+    anchors = [g for g in candidates if roles[g] in ("anchor", "opaque")]
+    if anchors:  # epilogue of the latest producer; other inputs are read by it from DRAM
+        keep = max(anchors, key=lambda g: max(members[g]))
+        return [keep] + [g for g in candidates if roles[g] == "pointwise"]
+    return candidates
+
+
+def _attention_groups(units: list[_Unit], producers: dict[str, int]) -> list[list[int]]:
+    """QK^T -> (scale, mask, cast) -> Softmax -> PV chains, with their Q/K/V layout copies."""
+    groups = []
+    for s in units:
+        if s.node.kind != "softmax":
+            continue
+        qk = _walk_back(s, units, producers)
+        pv = _walk_forward(s, units)
+        if qk is None or pv is None:
+            continue
+        chain = sorted({*qk, *pv, s.index})
+        for i in (chain[0], chain[-1]):
+            chain += _layout_inputs(units[i], units, producers)
+        groups.append(sorted(set(chain)))
+    return groups
+
+
+def _is_act_matmul(u: _Unit) -> bool:
+    return u.node.kind == "gemm" and not any(t.is_weight for t in u.node.inputs)
+
+
+def _walk_back(s: _Unit, units, producers, hops: int = 4) -> list[int] | None:
+    path, cur = [], s
+    for _ in range(hops):
+        acts = [producers[t.name] for t in cur.node.inputs if t.name in producers]
+        acts = [p for p in acts if len(units[p].consumers) == 1]  # a shared mask is an input
+        if not acts:
+            return None
+        prev = units[acts[0]]
+        path.append(prev.index)
+        if _is_act_matmul(prev):
+            return path
+        if prev.node.kind != "elementwise":
+            return None
+        cur = prev
+    return None
+
+
+def _walk_forward(s: _Unit, units, hops: int = 3) -> list[int] | None:
+    path, cur = [], s
+    for _ in range(hops):
+        if len(cur.consumers) != 1:
+            return None
+        nxt = units[next(iter(cur.consumers))]
+        path.append(nxt.index)
+        if _is_act_matmul(nxt):
+            return path
+        if nxt.node.kind != "elementwise":
+            return None
+        cur = nxt
+    return None
+
+
+def _layout_inputs(u: _Unit, units, producers) -> list[int]:
+    """Single-use Transpose/Expand copies feeding an attention matmul (read in place)."""
+    found = []
+    for t in u.node.inputs:
+        p = producers.get(t.name)
+        while (
+            p is not None and units[p].node.op_type in LAYOUT_OPS and len(units[p].consumers) == 1
+        ):
+            found.append(p)
+            src = units[p].node.inputs[0].name
+            p = producers.get(src)
+    return found
+
+
+# ---- kernel construction
+def _kernel(group: list[_Unit], producers: dict[str, int], fused: bool) -> Kernel:
+    inside = {u.index for u in group}
+    produced = {t.name for u in group for t in u.node.outputs}
+    reads: dict[str, TensorUse] = {}
+    skip_write = 0
+    for u in group:
+        for t in u.node.inputs:
+            if t.name not in produced and t.name not in reads:
+                reads[t.name] = t
+        if fused and u.node.op_type == "Concat":
+            skip_write += _append_in_place(u.node, producers, reads)
+    writes = [
+        t for u in group for t in u.node.outputs if not u.consumers or not u.consumers <= inside
+    ]
+    anchor = next((u for u in group if u.node.kind in ANCHORS), None)
+    lead = anchor or next((u for u in group if u.node.kind in REDUCTIONS), group[0])
+    kind = "attention" if len(group) > 1 and _is_attention(group) else lead.node.kind
+    ins = tuple(reads.values())
+    return Kernel(
+        name=lead.node.name,
+        kind=kind,
+        flops=sum(u.node.flops for u in group),
+        bytes_read=float(sum(t.nbytes for t in ins)),
+        bytes_written=float(sum(t.nbytes for t in writes) - skip_write),
+        weight_bytes=float(sum(t.nbytes for t in ins if t.is_weight)),
+        compute_dtype=lead.node.compute_dtype,
+        gemm_mnk=None if kind == "attention" else lead.node.gemm_mnk,
+        launch_class={"gemm": "gemm", "conv": "gemm", "attention": "attention"}.get(
+            kind, "default"
+        ),
+        nodes=tuple(u.node.name for u in group),
+        segment=lead.node.segment,
+        layer=lead.node.layer,
+        outputs=tuple(writes),
+        inputs=ins,
+    )
+
+
+def _is_attention(group: list[_Unit]) -> bool:
+    kinds = [u.node.kind for u in group]
+    return "softmax" in kinds and sum(_is_act_matmul(u) for u in group) == 2
+
+
+def _append_in_place(concat: OpNode, producers: dict[str, int], reads: dict[str, TensorUse]) -> int:
+    """A Concat onto a caller-provided activation (the KV cache) writes only the new rows."""
+    for t in concat.inputs:
+        if t.name not in producers and not t.is_weight and len(t.shape) >= 3 and t.name in reads:
+            del reads[t.name]
+            return t.nbytes
+    return 0
