@@ -34,7 +34,7 @@ from orin_emu.power import (
     gpu_rail_power_w,
     module_power_w,
 )
-from orin_emu.profile import Profile, load_profile
+from orin_emu.profile import Profile, clear_caches, load_profile
 
 CALIBRATION_PATH = Path(__file__).resolve().parent / "data" / "orin-calibration.json"
 Predictor = Callable[[], float]
@@ -443,6 +443,8 @@ def write_fit(path: Path = EFFICIENCY_PATH) -> dict[str, Any]:
         json.dump(data, f, indent=2)
         f.write("\n")
     os.replace(tmp, path)
+    for clear in (clear_caches, default_efficiency.cache_clear, nx16_soak.cache_clear):
+        clear()
     return data
 
 

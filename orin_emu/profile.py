@@ -259,6 +259,12 @@ def _fitted_values() -> dict[str, Any]:
     return json.loads(FITTED_PATH.read_text())["fitted"]
 
 
+def clear_caches() -> None:
+    """Forget loaded profiles and fitted values (after a refit rewrote gpu_efficiency.json)."""
+    _fitted_values.cache_clear()
+    _load.cache_clear()
+
+
 def _fitted(reader: _Reader, where: str, key: Any) -> Any:
     fitted = _fitted_values()
     if key not in fitted:

@@ -94,71 +94,46 @@ def test_user_profile_path_loads(tmp_path):
     assert load_profile(str(path)).name == "mine"
 
 
-def _edit(text: str, old: str, new: str) -> str:
-    assert old in text, old
-    return text.replace(old, new, 1)
-
-
 BASE = AGX64.read_text()
+CORES = 'cores = { value = 12, source = "orin.md modules table: 12x Cortex-A78AE" }'
+L2 = 'l2_bytes = { value = 4194304, source = "orin.md modules table: GPU L2 4 MB" }'
+# case -> (text replaced, replacement, key the error must name, what it must say)
 CASES = {
-    "unknown key": (_edit(BASE, "sm_count =", "sm_cnt ="), "gpu.sm_cnt", "allowed"),
-    "unknown top table": (BASE + "\n[gpus]\n", "gpus", "allowed"),
-    "missing field": (
-        _edit(BASE, "dram_bus_bits", "# dram_bus_bits"),
-        "memory.dram_bus_bits",
-        "missing",
-    ),
-    "missing source": (
-        _edit(
-            BASE,
-            'cores = { value = 12, source = "orin.md modules table: 12x Cortex-A78AE" }',
-            "cores = { value = 12 }",
-        ),
-        "cpu.cores.source",
-        "missing",
-    ),
+    "unknown key": ("sm_count =", "sm_cnt =", "gpu.sm_cnt", "allowed"),
+    "unknown top table": ("[gpu]\n", "[gpus]\n[gpu]\n", "gpus", "allowed"),
+    "missing field": ("dram_bus_bits", "# dram_bus_bits", "memory.dram_bus_bits", "missing"),
+    "missing source": (CORES, "cores = { value = 12 }", "cpu.cores.source", "missing"),
     "wrong type": (
-        _edit(BASE, "sm_count = { value = 16", 'sm_count = { value = "16"'),
+        "sm_count = { value = 16",
+        'sm_count = { value = "16"',
         "gpu.sm_count",
         "integer",
     ),
-    "plain number": (
-        _edit(
-            BASE,
-            'l2_bytes = { value = 4194304, source = "orin.md modules table: GPU L2 4 MB" }',
-            "l2_bytes = 4194304",
-        ),
-        "gpu.l2_bytes",
-        "inline table",
-    ),
+    "plain number": (L2, "l2_bytes = 4194304", "gpu.l2_bytes", "inline table"),
     "out of range": (
-        _edit(BASE, "ambient_c = { value = 25.0", "ambient_c = { value = 250.0"),
+        "ambient_c = { value = 25.0",
+        "ambient_c = { value = 250.0",
         "thermal.ambient_c",
-        "allowed: -40 to 85",
+        "-40 to 85",
     ),
     "mode out of range": (
-        _edit(BASE, "tpc_online = { value = 8", "tpc_online = { value = 9"),
+        "tpc_online = { value = 8",
+        "tpc_online = { value = 9",
         "power_modes.MAXN.tpc_online",
         "allowed",
     ),
-    "ladder not ascending": (
-        _edit(BASE, "[306, 408,", "[408, 306,"),
-        "gpu.clock_ladder_mhz",
-        "ascending",
-    ),
-    "unknown default mode": (
-        _edit(BASE, 'default_power_mode = "MAXN"', 'default_power_mode = "MAX"'),
-        "default_power_mode",
-        "MAXN, 50W",
-    ),
+    "ladder not ascending": ("[306, 408,", "[408, 306,", "gpu.clock_ladder_mhz", "ascending"),
+    "unknown default mode": ('mode = "MAXN"', 'mode = "MAX"', "default_power_mode", "MAXN, 50W"),
     "bad cooling": (
-        _edit(BASE, 'default_cooling = "fan"', 'default_cooling = "water"'),
+        'cooling = "fan"',
+        'cooling = "water"',
         "thermal.default_cooling",
         "fan, passive",
     ),
-    "bad TOML": (BASE[:3000], "", "malformed TOML"),
+    "bad TOML": (L2, L2[:40], "", "malformed TOML"),
     "unknown fitted key": (
-        _edit(BASE, '"agx32.pj_per_flop_fp16"', '"agx99.pj"'),
+        '"agx32.pj_per_flop_fp16"',
+        '"agx99.pj"',
         "power.pj_per_flop_fp16.fitted",
         "allowed",
     ),
@@ -167,9 +142,10 @@ CASES = {
 
 @pytest.mark.parametrize("case", list(CASES))
 def test_bad_profile_gives_one_line_error_naming_file_and_key(case, tmp_path: Path):
-    text, key, what = CASES[case]
+    old, new, key, what = CASES[case]
+    assert old in BASE
     path = tmp_path / "bad.toml"
-    path.write_text(text)
+    path.write_text(BASE.replace(old, new, 1))
     with pytest.raises(EmuError) as e:
         load_profile(str(path))
     msg = str(e.value)
