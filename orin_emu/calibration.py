@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from orin_emu.errors import EmuError
-from orin_emu.hardware import EFFICIENCY_PATH, GpuEfficiency, KernelTable
+from orin_emu.hardware import EFFICIENCY_PATH, GpuEfficiency, KernelTable, default_efficiency
 from orin_emu.ir import Kernel
 from orin_emu.power import (
     Activity,
