@@ -83,3 +83,13 @@ def test_register_point_for_end_to_end_ids(monkeypatch):
         cal.register_point("made-up-point", lambda: 1.0)
     with pytest.raises(EmuError, match="no predictor"):
         cal.calibration_report(["llama-3.2-3b-w4a16-decode"])
+
+
+def test_write_fit_and_report_cli(tmp_path, capsys):
+    out = tmp_path / "eff.json"
+    cal.write_fit(out)
+    assert json.loads(out.read_text()) == json.loads(EFFICIENCY_PATH.read_text())
+    assert not list(tmp_path.glob("*.tmp"))
+    assert cal.main(["report"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == len(cal.POINTS) and lines[0].startswith("dram-read-bw")
