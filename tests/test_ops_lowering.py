@@ -50,6 +50,30 @@ def test_fused_attention_kernel(llama_nodes):
     assert attn[0].bytes_read == q + 2 * kv + 2 and attn[0].bytes_written == q
     scores = 4 * SEQ * (SEQ + PAST)  # heads x queries x keys
     assert attn[0].flops == 2 * 2 * SEQ * (SEQ + PAST) * D + 5 * scores + scores  # + the scale
+    eager = lower(llama_nodes, "torch-eager")
+    assert not [k for k in eager if k.kind == "attention"]
+
+
+def test_kv_concat_appends_in_place(llama_nodes):
+    trt, eager = lower(llama_nodes, "tensorrt"), lower(llama_nodes, "torch-eager")
+    (k_trt,) = [k for k in trt if "node_cat" in k.nodes]
+    (k_eager,) = [k for k in eager if "node_cat" in k.nodes]
+    new, past = SEQ * D * 2, PAST * D * 2
+    assert k_eager.bytes_read == new + past and k_eager.bytes_written == new + past
+    assert "past_k" not in {t.name for t in k_trt.inputs}
+    assert k_trt.outputs[0].shape == (1, 4, SEQ + PAST, D // 4)  # full present key for liveness
+    # the k_proj GEMM writes just the new rows into the cache
+    assert k_trt.bytes_written == new
+
+
+def test_views_launch_no_kernels():
+    shape = numpy_helper.from_array(np.array([4, 32], np.int64), "shape")
+    m = model(
+        [helper.make_node("Reshape", ["x", "shape"], ["y"], name="r")],
+        [("x", F16, [1, 4, 32])],
+        [("y", F16, [4, 32])],
+        [shape],
+    )
     for runtime in RUNTIMES:
         assert lower(trace_onnx(m), runtime) == []
 
