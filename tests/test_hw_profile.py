@@ -5,6 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from orin_emu.errors import EmuError
 from orin_emu.profile import PROFILES_DIR, list_profiles, load_profile
@@ -153,3 +155,16 @@ def test_bad_profile_gives_one_line_error_naming_file_and_key(case, tmp_path: Pa
     assert str(path) in msg
     assert not key or f"'{key}'" in msg
     assert what in msg
+
+
+@settings(max_examples=25, deadline=None)
+@given(ambient=st.floats(-100, 200, allow_nan=False))
+def test_ambient_loads_iff_in_range(ambient, tmp_path_factory):
+    path = tmp_path_factory.mktemp("p") / "amb.toml"
+    old = "ambient_c = { value = 25.0"
+    path.write_text(BASE.replace(old, f"ambient_c = {{ value = {ambient!r}", 1))
+    if -40 <= ambient <= 85:
+        assert load_profile(str(path)).thermal.ambient_c == ambient
+    else:
+        with pytest.raises(EmuError, match="thermal.ambient_c"):
+            load_profile(str(path))
