@@ -1,12 +1,13 @@
 """Geodesic distances on the 5 cm navigable grid, without a navmesh.
 
 Habitat measures string-pulled paths on a Recast navmesh. Here the navigable cells (see
-``scene.navigable_from_occupancy``) form a 16-connected graph: the 8 king moves plus the 8
-knight moves, a knight move allowed only when both cells its straight line passes are
-navigable, a diagonal only when both side cells are. In open space a 16-connected path is at
-most 1/cos(13.3 deg) - 1 = 2.75 % longer than the straight line (1.6 % on average), inside the
-3 % the issue asks for. ``scipy.sparse.csgraph.dijkstra`` with all view-point cells as sources
-(``min_only=True``) gives one multi-goal field per (scene, category) in one call.
+``scene.navigable_from_occupancy``) form a lattice graph whose moves reach up to 3 cells
+(32-connected: king, knight and (1, 3)/(2, 3) moves), a move allowed only when every cell its
+straight line passes is navigable. In open space a path on this lattice is at most
+1/cos(9.2 deg) - 1 = 1.3 % longer than the straight line (16-connected: 2.75 %, which bends
+around wall ends pushed to about 3 %), so the issue's 3 % holds with margin.
+``scipy.sparse.csgraph.dijkstra`` with all view-point cells as sources (``min_only=True``)
+gives one multi-goal field per (scene, category) in one call.
 
 A lookup at an arbitrary point (the agent is not at cell centres after a 0.25 m step) takes
 the minimum over the 3x3 neighbouring cells of field + straight distance to the cell centre,
@@ -22,7 +23,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from functools import cached_property
+from functools import cached_property, lru_cache
 
 import numpy as np
 from scipy import ndimage
@@ -35,32 +36,45 @@ VIEW_POINT_RADIUS_M = 1.0  # "within 1.0 m of the object"
 VIEW_POINT_STRIDE = 2  # cells: view points on a 0.1 m grid
 SIGHT_STEP_CELLS = 0.5  # line-of-sight samples per cell along a ray
 
-# (dr, dc) -> cells the straight move passes through (both must be navigable).
-MOVES_16: dict[tuple[int, int], tuple[tuple[int, int], ...]] = {
-    (0, 1): (),
-    (1, 0): (),
-    (1, 1): ((0, 1), (1, 0)),
-    (1, -1): ((0, -1), (1, 0)),
-    (1, 2): ((0, 1), (1, 1)),
-    (2, 1): ((1, 0), (1, 1)),
-    (1, -2): ((0, -1), (1, -1)),
-    (2, -1): ((1, 0), (1, -1)),
-}
+NEIGHBOUR_RADIUS = 3  # moves up to 3 cells away: 32-connected (2 would be 16-connected)
 
 
-def grid_graph(navigable: np.ndarray, cell_m: float) -> tuple[csr_matrix, np.ndarray]:
-    """Undirected 16-connected graph of navigable cells: (csr matrix, node index, -1 = none)."""
+@lru_cache
+def moves(radius: int = NEIGHBOUR_RADIUS) -> dict[tuple[int, int], tuple[tuple[int, int], ...]]:
+    """Undirected lattice moves (dr, dc) with max(|dr|, |dc|) <= radius and gcd 1, each with
+    the cells its straight line passes through (all must be navigable; a line through a cell
+    corner needs both cells beside it, so diagonals cannot cut corners)."""
+    out = {}
+    for dr in range(0, radius + 1):
+        for dc in range(-radius, radius + 1):
+            if (dr == 0 and dc <= 0) or math.gcd(dr, abs(dc)) != 1:
+                continue
+            t = np.linspace(0.0, 1.0, 2001)[:, None]
+            normal = np.array([-dc, dr]) / math.hypot(dr, dc) * 1e-4
+            cells = set()
+            for off in (-normal, normal):
+                pts = np.floor(0.5 + t * np.array([dr, dc]) + off).astype(int)
+                cells |= {(int(a), int(b)) for a, b in pts}
+            cells -= {(0, 0), (dr, dc)}
+            out[(dr, dc)] = tuple(sorted(cells))
+    return out
+
+
+def grid_graph(
+    navigable: np.ndarray, cell_m: float, radius: int = NEIGHBOUR_RADIUS
+) -> tuple[csr_matrix, np.ndarray]:
+    """Undirected lattice graph of navigable cells: (csr matrix, node index, -1 = none)."""
     rows, cols = navigable.shape
     index = np.full(navigable.shape, -1, dtype=np.int64)
     index[navigable] = np.arange(int(navigable.sum()))
-    pad = 2
+    pad = radius
     nav = np.pad(navigable, pad, constant_values=False)
 
     def shifted(dr: int, dc: int) -> np.ndarray:
         return nav[pad + dr : pad + dr + rows, pad + dc : pad + dc + cols]
 
     src, dst, wts = [], [], []
-    for (dr, dc), passed in MOVES_16.items():
+    for (dr, dc), passed in moves(radius).items():
         ok = navigable & shifted(dr, dc)
         for pr, pc in passed:
             ok &= shifted(pr, pc)
