@@ -8,6 +8,14 @@ from edgenav.quant.gptq import (
     gptq_quantize_model,
     rtn_quantize,
 )
+from edgenav.quant.int8 import (
+    CLIP_METHODS,
+    Int8Weight,
+    QuantLinear,
+    calibrate,
+    quantize_model_int8,
+    quantize_weight_int8,
+)
 from edgenav.quant.lora import add_lora, lora_layers, merge_lora
 from edgenav.quant.nf4 import (
     NF4_CODE,
@@ -24,6 +32,12 @@ from edgenav.quant.onnx_ops import ONNX_SCHEMES, map_folded_weights, quantize_on
 from edgenav.quant.views import dequantized_copy, quantized_weights
 
 __all__ = [
+    "CLIP_METHODS",
+    "Int8Weight",
+    "QuantLinear",
+    "calibrate",
+    "quantize_model_int8",
+    "quantize_weight_int8",
     "GPTQLinear",
     "GPTQWeight",
     "gptq_quantize",

@@ -136,6 +136,75 @@ def _nbits_nodes(a, y, names, n, k, attrs):
 register_scheme("gptq4", OnnxScheme(_nbits_spec, _nbits_arrays, _nbits_nodes, _nbits_attrs))
 
 
+# ----------------------------------------------------------------------------- INT8 (QDQ)
+def _int8_attrs(w, n, k):
+    return {}
+
+
+def _int8_spec(n, k, dt, attrs):
+    i8 = np.dtype(np.int8)
+    return {"W": (i8, (k, n)), "w_scale": (dt, (n,)), "w_zero": (i8, (n,)),
+            "x_scale": (dt, ()), "x_zero": (i8, ())}  # fmt: skip
+
+
+def _int8_arrays(w, dt):
+    return {
+        "W": np.ascontiguousarray(w.qweight.numpy().T),
+        "w_scale": w.w_scale.numpy().astype(dt),
+        "w_zero": np.zeros(w.shape[0], np.int8),
+        "x_scale": np.array(w.act_scale, dt),
+        "x_zero": np.array(0, np.int8),
+    }
+
+
+def _qdq_nodes(a, y, names, n, k, attrs):
+    """Static QDQ: Q/DQ on the activation, DQ (per output channel) on the int8 weight."""
+    xs, xz = names["x_scale"], names["x_zero"]
+    return [
+        helper.make_node("QuantizeLinear", [a, xs, xz], [f"{y}_xq"], name=f"{y}_Q"),
+        helper.make_node("DequantizeLinear", [f"{y}_xq", xs, xz], [f"{y}_xdq"], name=f"{y}_DQx"),
+        helper.make_node(
+            "DequantizeLinear",
+            [names["W"], names["w_scale"], names["w_zero"]],
+            [f"{y}_wdq"],
+            name=f"{y}_DQw",
+            axis=1,
+        ),  # fmt: skip
+        helper.make_node("MatMul", [f"{y}_xdq", f"{y}_wdq"], [y], name=f"{y}_MatMul"),
+    ]
+
+
+def _dyn_spec(n, k, dt, attrs):
+    return {"W": (np.dtype(np.int8), (k, n)), "w_scale": (np.dtype(np.float32), (n,))}
+
+
+def _dyn_arrays(w, dt):
+    return {"W": np.ascontiguousarray(w.qweight.numpy().T), "w_scale": w.w_scale.numpy()}
+
+
+def _dyn_nodes(a, y, names, n, k, attrs):
+    """ORT quantize_dynamic's form: uint8 activations quantized per call, integer matmul."""
+    f32 = onnx.TensorProto.FLOAT
+    cast = attrs["dtype"] != np.float32  # DynamicQuantizeLinear takes float32 only
+    xf, yf = (f"{y}_xf", f"{y}_yf") if cast else (a, y)
+    xq, xs, xz, acc = f"{y}_xq", f"{y}_xs", f"{y}_xz", f"{y}_acc"
+    nodes = [
+        helper.make_node("DynamicQuantizeLinear", [xf], [xq, xs, xz], name=f"{y}_DQL"),
+        helper.make_node("MatMulInteger", [xq, names["W"], xz], [acc], name=f"{y}_MMInt"),
+        helper.make_node("Cast", [acc], [f"{acc}_f"], name=f"{y}_CastAcc", to=f32),
+        helper.make_node("Mul", [xs, names["w_scale"]], [f"{y}_s"], name=f"{y}_Scale"),
+        helper.make_node("Mul", [f"{acc}_f", f"{y}_s"], [yf], name=f"{y}_Rescale"),
+    ]
+    if cast:
+        nodes.insert(0, helper.make_node("Cast", [a], [xf], name=f"{y}_CastIn", to=f32))
+        nodes.append(helper.make_node("CastLike", [yf, a], [y], name=f"{y}_CastOut"))
+    return nodes
+
+
+register_scheme("w8a8", OnnxScheme(_int8_spec, _int8_arrays, _qdq_nodes, _int8_attrs))
+register_scheme("w8a8-dynamic", OnnxScheme(_dyn_spec, _dyn_arrays, _dyn_nodes, _int8_attrs))
+
+
 # ----------------------------------------------------------------------------- graph rewrite
 @dataclass
 class _Site:
@@ -267,7 +336,7 @@ def _rewrite_site(graph, site: _Site, w, sch: OnnxScheme, declared, weightless):
     if w is not None and tuple(w.shape) != (n, k):
         raise EdgeNavError(f"quantize_onnx_linears: {site.weight} is {n}x{k} in the graph, "
                            f"quantized weight is {tuple(w.shape)}")  # fmt: skip
-    attrs = sch.attrs(w, n, k)
+    attrs = {**sch.attrs(w, n, k), "dtype": dt}
     spec = sch.spec(n, k, dt, attrs)
     tnames = {s: f"{site.weight}.{s}" for s in spec}
     if weightless:

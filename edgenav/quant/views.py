@@ -17,12 +17,14 @@ import torch
 from torch import nn
 
 from edgenav.quant.gptq import GPTQLinear
+from edgenav.quant.int8 import QuantLinear
 from edgenav.quant.nf4 import nf4_weight, replace_module
 
 # module type -> function giving its quantized weight (NF4Weight, GPTQWeight, Int8Weight)
 WEIGHT_READERS: dict[type, Callable[[nn.Module], object]] = {
     bnb.nn.Linear4bit: nf4_weight,
     GPTQLinear: lambda m: m.quantized,
+    QuantLinear: lambda m: m.quantized,
 }
 
 
