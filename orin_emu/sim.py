@@ -70,6 +70,12 @@ class SimConfig:
     seed: int = 0
     jitter: float = JITTER_SIGMA
     burst_ms: float = BURST_MS
+    runtime_params: tuple[tuple[str, float], ...] = ()  # overrides (used by the runtime fit)
+
+    def resolved_runtime(self) -> Runtime:
+        """The runtime with its fitted parameters, then these overrides."""
+        params = dict(self.runtime_params)
+        return replace(get_runtime(self.runtime, fitted=not params), **params)
 
     def __post_init__(self) -> None:
         checks = (
@@ -310,7 +316,7 @@ class Simulator:
         self.plan, self.cfg = plan, cfg
         self.profile = cfg.profile
         self.mode = cfg.profile.mode(cfg.power_mode)
-        self.runtime = get_runtime(cfg.runtime)
+        self.runtime = cfg.resolved_runtime()
         self.pricer = ChunkPricer(
             model, plan, self.profile, self.mode, self.runtime, cfg.precision, cfg.nf4_kernel
         )
@@ -528,6 +534,8 @@ def _weights_by_instance(model, plan: StepPlan, precision: str | None) -> dict[s
     out = {}
     for seg in model.segments:
         name = seg["name"]
+        if seg.get("shares_weights_with") in used:
+            continue  # tied weights (e.g. lm_head = embedding) are stored once
         if name in used:
             copies = len(seg.get("layers", ())) if seg.get("role") == "decoder" else 1
             out[name] = int(per_segment.get(name, 0)) * max(copies, 1)
@@ -607,5 +615,5 @@ def run_workload(
     inputs: dict | None = None,
 ) -> RunResult:
     """Plan the named workload (with the runtime's per-token host cost) and emulate it."""
-    plan = build_plan(workload, model, opts, token_us=get_runtime(cfg.runtime).token_us)
+    plan = build_plan(workload, model, opts, token_us=cfg.resolved_runtime().token_us)
     return emulate(model, plan, cfg, trace_out=trace_out, inputs=inputs)
