@@ -99,38 +99,45 @@ class Geometry:
 
 
 class Raycaster:
-    """Renders rgb/depth/semantic for a camera pose in one scene; per-scene work is done once."""
+    """Renders rgb/depth/semantic for a camera pose in one scene; per-scene work is done once.
+
+    Per column, a hit covers a contiguous range of rows, so a column splits into at most
+    2K + 2 runs of rows that see the same surface. Every surface's planar depth is
+    ``a + b / v`` for the row's slope v: a wall face at t is (t, 0); floor, ceiling and
+    horizontal box faces at relative height e are (0, e). Runs are classified on small
+    [W, runs, K] arrays and only then expanded to pixels, so the per-pixel work does not grow
+    with K.
+    """
 
     def __init__(self, geometry: Geometry, camera: CameraConfig | None = None):
         self.geometry = geometry
         self.camera = cam = camera or CameraConfig()
-        tan_h = np.tan(np.radians(cam.hfov_deg) / 2)
-        tan_v = tan_h * cam.height / cam.width  # square pixels
-        self.u = (tan_h * ((np.arange(cam.width) + 0.5) * 2 / cam.width - 1)).astype(np.float64)
-        self.v = (tan_v * (1 - (np.arange(cam.height) + 0.5) * 2 / cam.height)).astype(np.float32)
-        self.tan_h = tan_h
+        self.tan_h = np.tan(np.radians(cam.hfov_deg) / 2)
+        self.tan_v = self.tan_h * cam.height / cam.width  # square pixels
+        self.u = self.tan_h * ((np.arange(cam.width) + 0.5) * 2 / cam.width - 1)
+        self.v = self.tan_v * (1 - (np.arange(cam.height) + 0.5) * 2 / cam.height)
+        # 1 / v per row; a row exactly on the horizon (odd heights) never meets floor/ceiling.
+        with np.errstate(divide="ignore"):
+            self.inv_v = np.where(self.v == 0, 1e30, 1 / self.v).astype(np.float32)[:, None]
+        self.horizon = int(np.floor(cam.height / 2 - 0.5)) + 1  # first row looking down
         self._prepare_segments()
-        self._prepare_background()
         self._prepare_palette()
 
     def _prepare_segments(self) -> None:
         g, h = self.geometry, self.camera.camera_height
         self.ax, self.az = g.segments[:, 0].copy(), g.segments[:, 1].copy()
         self.ex, self.ez = g.segments[:, 2] - self.ax, g.segments[:, 3] - self.az
-        self.seg_ids = g.instance_ids
+        # Per-segment tables get one extra dummy entry (id 0, empty band) for "no hit".
+        self.dummy = len(g.segments)
+        self.seg_ids = np.append(g.instance_ids, 0)
         # Band edges relative to the camera: a ray of slope v at depth t is at height h + v t.
-        self.rel_lo = (g.bands[:, 0] - h).astype(np.float32)
-        self.rel_hi = (g.bands[:, 1] - h).astype(np.float32)
-
-    def _prepare_background(self) -> None:
-        """Floor and ceiling depend on the row only: planar depth h / |v| (or (c - h) / v)."""
-        g, h = self.geometry, self.camera.camera_height
-        up = self.v > 0
-        ceiling = np.inf if g.ceiling_height is None else g.ceiling_height - h
-        self.bg_depth = np.where(up, ceiling / self.v, h / -self.v)
-        self.bg_depth = self.bg_depth.astype(np.float32)[:, None]
+        self.rel_lo = np.append(g.bands[:, 0] - h, np.inf)
+        self.rel_hi = np.append(g.bands[:, 1] - h, -np.inf)
+        ceiling = np.inf if g.ceiling_height is None else g.ceiling_height
+        self.full_height = (self.rel_lo <= -h) & (self.rel_hi >= ceiling - h)
+        self.rel_ceiling = ceiling - h
         n = len(g.colours)  # palette slots: instance ids, then floor (n), ceiling (n + 1)
-        self.bg_ids = np.where(up, n + 1, n).astype(np.int32)[:, None]
+        self.floor_slot, self.ceiling_slot = n, n + 1
 
     def _prepare_palette(self) -> None:
         levels = np.arange(SHADE_LEVELS) / (SHADE_LEVELS - 1)
@@ -139,6 +146,7 @@ class Raycaster:
         colours = np.vstack([g.colours, [g.floor_colour, g.ceiling_colour]]).astype(np.float64)
         self.palette = (colours[:, None, :] * shade[None, :, None]).round().astype(np.uint8)
         self.palette = self.palette.reshape(-1, 3)
+        self.slot_semantic = np.concatenate([np.arange(len(g.colours)), [0, 0]]).astype(np.int32)
 
     def _hits(self, x: float, z: float, yaw: float) -> tuple[np.ndarray, np.ndarray]:
         """Planar depth [W, S'] of every column's ray on every segment in view (inf = miss).
@@ -165,72 +173,97 @@ class Raycaster:
         return t, idx
 
     def _layers(self, t: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """K nearest hits per column, sorted: depth [W, K] and segment index [W, K] (-1 = none)."""
+        """K nearest hits per column, sorted: depth [W, K] and segment index [W, K].
+
+        Hits behind a column's first floor-to-ceiling face are never seen: they are dropped,
+        and so are layers no column uses, which keeps K small for the per-pixel work.
+        """
         k = min(self.camera.max_layers, t.shape[1])
-        if k == 0:
-            return np.full((len(self.u), 0), np.inf), np.zeros((len(self.u), 0), np.int64)
-        part = np.argpartition(t, k - 1, axis=1)[:, :k] if k < t.shape[1] else None
+        if k == 0:  # nothing in view: one empty layer on the dummy segment
+            return np.full((len(self.u), 1), np.inf), np.full((len(self.u), 1), self.dummy)
         cols = np.arange(t.shape[0])[:, None]
-        order = part if part is not None else np.broadcast_to(np.arange(k), t.shape)
+        if k < t.shape[1]:
+            order = np.argpartition(t, k - 1, axis=1)[:, :k]
+        else:
+            order = np.broadcast_to(np.arange(k), t.shape)
         tk = t[cols, order]
         srt = np.argsort(tk, axis=1)
-        tk, order = tk[cols, srt], order[cols, srt]
-        used = int(np.isfinite(tk).any(axis=0).sum())  # trim layers no column uses
-        return tk[:, :used], idx[order[:, :used]]
+        tk, seg = tk[cols, srt], idx[order[cols, srt]]
+        full = self.full_height[seg] & np.isfinite(tk)
+        last = np.where(full.any(axis=1), full.argmax(axis=1), np.isfinite(tk).sum(axis=1) - 1)
+        used = max(1, int(last.max()) + 1)
+        tk = tk[:, :used]
+        tk[np.arange(used)[None, :] > last[:, None]] = np.inf
+        return tk, seg[:, :used]
 
     def render(self, x: float, z: float, yaw: float) -> dict[str, np.ndarray]:
         """Observations at camera position (x, z) and yaw: Habitat keys, dtypes and shapes."""
         planar, slot = self._compose(*self._layers(*self._hits(x, z, yaw)))
-        semantic = np.where(slot >= len(self.geometry.colours), 0, slot)
         return {
             "rgb": self._shade(planar, slot),
             "depth": self._depth(planar)[..., None],
-            "semantic": semantic[..., None],
+            "semantic": self.slot_semantic[slot][..., None],
         }
+
+    def _row_ranges(self, tk: np.ndarray, seg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Rows [r0, r1) whose ray is inside each hit's band (v_lo <= v_row <= v_hi)."""
+        H = len(self.v)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            v_lo, v_hi = self.rel_lo[seg] / tk, self.rel_hi[seg] / tk
+            r0 = np.ceil((1 - v_hi / self.tan_v) * H / 2 - 0.5)
+            r1 = np.floor((1 - v_lo / self.tan_v) * H / 2 - 0.5) + 1
+        r0, r1 = np.clip(r0, 0, H), np.clip(r1, 0, H)
+        empty = ~np.isfinite(tk) | (r1 <= r0)
+        r0[empty] = r1[empty] = H
+        return r0.astype(np.int64), r1.astype(np.int64)
 
     def _compose(self, tk: np.ndarray, seg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per pixel, the first layer whose band the row's ray crosses; floor/ceiling otherwise."""
-        W, K = tk.shape
-        if K == 0:
-            return np.broadcast_to(self.bg_depth, (len(self.v), W)).copy(), np.broadcast_to(
-                self.bg_ids, (len(self.v), W)
-            ).copy()
-        tk32 = tk.astype(np.float32)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            v_lo = self.rel_lo[seg] / tk32  # a row sees layer k iff v_lo <= v <= v_hi
-            v_hi = self.rel_hi[seg] / tk32
-        v = self.v[:, None, None]
-        covered = (v >= v_lo) & (v <= v_hi)  # [H, W, K]; inf depth gives 0/inf bounds -> False
-        first = covered.argmax(axis=2)
-        hit = np.take_along_axis(covered, first[..., None], axis=2)[..., 0]
-        flat = np.arange(W)[None, :] * K + first
-        planar = tk32.reshape(-1)[flat]
-        ids = self.seg_ids[seg].reshape(-1)
-        inst = ids[flat]
-        planar = self._top_faces(planar, flat, tk32, seg, ids)
-        planar = np.where(hit, planar, self.bg_depth)
-        inst = np.where(hit, inst, self.bg_ids)
-        return planar, inst
+        H, W = len(self.v), tk.shape[0]
+        r0, r1 = self._row_ranges(tk, seg)
+        horizon = np.full((W, 1), self.horizon)
+        bounds = np.sort(np.concatenate([r0, r1, horizon], axis=1), axis=1)  # [W, 2K + 1]
+        start = np.concatenate([np.zeros((W, 1), np.int64), bounds], axis=1)  # run starts
+        a, b, slot = self._classify_runs(start, tk, seg, r0, r1)
+        # Expand runs to pixels: a row's run index is the number of bounds at or above it.
+        R = start.shape[1]
+        cols = np.arange(W)[:, None]
+        marks = np.bincount((bounds * W + cols).ravel(), minlength=(H + 1) * W)[: H * W]
+        run = np.cumsum(marks.reshape(H, W), axis=0) + np.arange(W) * R
+        planar = a.ravel()[run] + b.ravel()[run] * self.inv_v
+        return planar, slot.ravel()[run]
 
-    def _top_faces(self, planar, flat, tk32, seg, ids) -> np.ndarray:
-        """A pixel whose first covering hit leaves a footprint it entered above (or below) the
-        band sees the horizontal face: its depth is where the ray crosses that band edge."""
-        W, K = tk32.shape
-        ids_k = ids.reshape(W, K)
+    def _classify_runs(self, start, tk, seg, r0, r1):
+        """(a, b, palette slot) per run [W, R]; depth of a row in the run is a + b / v."""
+        W = tk.shape[0]
+        srow = np.minimum(start, len(self.v) - 1)
+        v = self.v[srow]  # [W, R] slope of each run's first row
+        cov = (r0[:, None, :] <= start[..., None]) & (start[..., None] < r1[:, None, :])
+        any_cov = cov.any(axis=2)
+        k = np.where(any_cov, cov.argmax(axis=2), 0)
+        cols = np.arange(W)[:, None]
+        t_k, s_k = tk[cols, k], seg[cols, k]
+        # A covering hit that leaves a footprint entered outside the band sees its top/bottom.
+        t_in = self._entered(tk, seg)[cols, k]
+        edge = np.where(v < 0, self.rel_hi[s_k], self.rel_lo[s_k])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_face = edge / v
+        face = any_cov & np.isfinite(t_in) & (t_face >= t_in) & (t_face <= t_k)
+        up = v >= 0
+        bg_b = np.where(up, self.rel_ceiling, -self.camera.camera_height)
+        a = np.where(any_cov & ~face, t_k, 0.0).astype(np.float32)
+        b = np.where(face, edge, np.where(any_cov, 0.0, bg_b)).astype(np.float32)
+        bg_slot = np.where(up, self.ceiling_slot, self.floor_slot)
+        slot = np.where(any_cov, self.seg_ids[s_k], bg_slot).astype(np.int32)
+        return a, b, slot
+
+    def _entered(self, tk: np.ndarray, seg: np.ndarray) -> np.ndarray:
+        """[W, K]: depth of the latest earlier hit on the same instance (-inf if none)."""
+        K = tk.shape[1]
+        ids = self.seg_ids[seg]
         earlier = np.tril(np.ones((K, K), bool), -1)  # earlier[k, j]: hit j comes before hit k
-        same = (ids_k[:, :, None] == ids_k[:, None, :]) & earlier & np.isfinite(tk32)[:, None, :]
-        entered = np.where(same, tk32[:, None, :], -np.inf).max(axis=2).reshape(-1)  # [W*K]
-        t_in = entered[flat.reshape(-1)]
-        face = np.flatnonzero(np.isfinite(t_in))
-        if face.size == 0:
-            return planar
-        v = self.v[face // W]
-        s = seg.reshape(-1)[flat.reshape(-1)[face]]
-        t_face = np.where(v < 0, self.rel_hi[s], self.rel_lo[s]) / v
-        out = planar.reshape(-1).copy()
-        good = (t_face >= t_in[face]) & (t_face <= out[face])
-        out[face[good]] = t_face[good]
-        return out.reshape(planar.shape)
+        same = (ids[:, :, None] == ids[:, None, :]) & earlier & np.isfinite(tk)[:, None, :]
+        return np.where(same, tk[:, None, :], -np.inf).max(axis=2)
 
     def _depth(self, planar: np.ndarray) -> np.ndarray:
         """Habitat DepthSensor: clip to [min, max] then normalise; no geometry reads 0."""
