@@ -68,7 +68,9 @@ class ObjectNavEnv(gym.Env):
         dataset: EpisodeDataset | str | Path,
         config: EnvConfig | None = None,
         render_mode: str | None = None,
+        casters: dict[str, Raycaster] | None = None,
     ):
+        """``casters``: per-scene raycasters to share between envs of one camera config."""
         self.dataset = dataset if isinstance(dataset, EpisodeDataset) else EpisodeDataset(dataset)
         if not self.dataset.episodes:
             raise EdgeNavError(f"{self.dataset.path}: no episodes")
@@ -79,7 +81,7 @@ class ObjectNavEnv(gym.Env):
         self.observation_space = observation_space(self.config.camera)
         self.action_space = spaces.Discrete(len(ACTIONS))
         self._by_id = {ep.episode_id: ep for ep in self.dataset.episodes}
-        self._casters: dict[str, Raycaster] = {}
+        self._casters = {} if casters is None else casters
         self.sim: EpisodeSim | None = None
         self._follower: GreedyGeodesicFollower | None = None
         self._last_obs: dict | None = None
