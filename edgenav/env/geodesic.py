@@ -245,11 +245,11 @@ class NavGrid:
         return float(self.scene.clearance[r, c]) - ERODED_RADIUS_M
 
 
-_OFF = np.arange(-1, 2)
-
-
 def distance_at(dist: np.ndarray, scene: Scene, x: float, z: float) -> float:
-    """Field value at a world point: min over the 3x3 cells of field + distance to centre."""
+    """Field value at a world point: min over the 3x3 cells of field + distance to centre.
+
+    Plain Python over one 3x3 ``tolist()``: a few microseconds, it runs every env step.
+    """
     cell = scene.cell_m
     ox, oz = scene.origin_xz
     r = int((z - oz) // cell)
@@ -257,7 +257,12 @@ def distance_at(dist: np.ndarray, scene: Scene, x: float, z: float) -> float:
     rows, cols = dist.shape
     if not (1 <= r < rows - 1 and 1 <= c < cols - 1):
         return float(dist[r, c]) if 0 <= r < rows and 0 <= c < cols else math.inf
-    sub = dist[r - 1 : r + 2, c - 1 : c + 2]
-    dz = oz + (r + _OFF + 0.5) * cell - z
-    dx = ox + (c + _OFF + 0.5) * cell - x
-    return float((sub + np.sqrt(dz[:, None] ** 2 + dx[None, :] ** 2)).min())
+    best = math.inf
+    z_base = oz + (r - 0.5) * cell - z
+    x_base = ox + (c - 0.5) * cell - x
+    for i, row in enumerate(dist[r - 1 : r + 2, c - 1 : c + 2].tolist()):
+        dz = z_base + i * cell
+        for j, v in enumerate(row):
+            if v < best:
+                best = min(best, v + math.hypot(dz, x_base + j * cell))
+    return best
