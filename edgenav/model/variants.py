@@ -1,0 +1,159 @@
+"""The seven variants compared everywhere (CLI, files, tables): weights x adapters x exits.
+
+| name         | weights                       | adapters                 | exits  |
+|--------------|-------------------------------|--------------------------|--------|
+| fp16         | FP16                          | full fine-tune           | none   |
+| deer-vla     | INT8 w8a8                     | full fine-tune           | static |
+| int8-ptq     | INT8 w8a8, calibrated PTQ     | full fine-tune           | none   |
+| gptq-4bit    | GPTQ 4-bit, group 128         | none                     | none   |
+| static-qlora | NF4 block 64, double quant    | LoRA r=64 a=16 on q, v   | none   |
+| edgenav-qe   | NF4 block 64, double quant    | LoRA r=64 a=16 on q, v   | dee    |
+| only-dee     | FP16                          | full fine-tune           | dee    |
+
+Quantized = the seven linears of every decoder layer (the 7B's 6.5B of 7.5B parameters); the
+vision towers, projector, token embedding and the action heads stay FP16, as bitsandbytes'
+QLoRA recipe keeps heads in high precision. On the CPU the "FP16" weights are FP16-rounded
+values held in float32 (CPU kernels are float32), so torch and onnxruntime agree on the numbers.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+from tqdm import tqdm
+
+from edgenav.errors import EdgeNavError
+from edgenav.model.checkpoint import load_checkpoint
+from edgenav.model.lam import NavLAM, build_lam, random_observations
+from edgenav.model.policies import ExitPolicy, calibrate_static, make_policy
+from edgenav.quant import add_lora, gptq_quantize_model, quantize_model_nf4
+
+DECODER_LINEARS = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
+LORA = {"r": 64, "alpha": 16, "targets": ("q_proj", "v_proj")}  # the paper's adapters
+DEE_TAU = 0.75  # nats: the paper's calibrated threshold (recalibrate per trained model)
+STATIC_BUDGET = 0.6  # DeeR-VLA compute budget: mean decoder layers per step / depth
+
+
+@dataclass(frozen=True)
+class Variant:
+    name: str
+    weights: str  # key of WEIGHTS: how decoder linears are stored
+    adapters: str  # "full" (every weight trained), "lora" (frozen base + LoRA), "none"
+    exits: str  # exit policy name
+    precision: str  # the stored format orin_emu prices (its PRECISIONS)
+
+
+VARIANTS: dict[str, Variant] = {
+    v.name: v
+    for v in (
+        Variant("fp16", "fp16", "full", "none", "fp16"),
+        Variant("deer-vla", "w8a8", "full", "static", "w8a8"),
+        Variant("int8-ptq", "w8a8", "full", "none", "w8a8"),
+        Variant("gptq-4bit", "gptq4", "none", "none", "w4a16"),
+        Variant("static-qlora", "nf4", "lora", "none", "nf4"),
+        Variant("edgenav-qe", "nf4", "lora", "dee", "nf4"),
+        Variant("only-dee", "fp16", "full", "dee", "fp16"),
+    )
+}
+
+
+def get_variant(name: str) -> Variant:
+    if name not in VARIANTS:
+        raise EdgeNavError(f"unknown variant {name!r}; valid: {', '.join(VARIANTS)}")
+    return VARIANTS[name]
+
+
+Batches = list[tuple[Tensor, Tensor]]
+
+
+def calibration_batches(lam: NavLAM, n: int = 32, batch: int = 8, seed: int = 0) -> Batches:
+    """(pixels, prompt ids) batches of env-shaped observations (Habitat keys, 160x120)."""
+    return [
+        lam.prepare(random_observations(lam.config, batch, seed=seed + i))
+        for i in range(math.ceil(n / batch))
+    ]
+
+
+def _fp16(lam: NavLAM, calib: Batches) -> NavLAM:
+    """Round every weight to FP16 and keep float32 compute (what a CPU runs)."""
+    with torch.no_grad():
+        for p in lam.parameters():
+            p.copy_(p.half().float())
+    return lam
+
+
+def _nf4(lam: NavLAM, calib: Batches) -> NavLAM:
+    return quantize_model_nf4(lam, targets=DECODER_LINEARS, blocksize=64, double_quant=True)
+
+
+def _gptq4(lam: NavLAM, calib: Batches) -> NavLAM:
+    """GPTQ layer by layer (as the reference does): each decoder layer is calibrated on the
+    hidden states the already-quantized layers below it produce, so the cost is linear in depth."""
+    _fp16(lam, calib)  # the float parts are FP16 like everywhere else
+    with torch.no_grad():
+        hidden = [lam.embed(*b) for b in calib]
+    cos, sin = lam.backbone.rope(hidden[0].shape[1])
+    for layer in tqdm(lam.backbone.layers, desc="gptq layers", disable=None, leave=False):
+        gptq_quantize_model(
+            layer, hidden, group_size=128, targets=DECODER_LINEARS,
+            forward=lambda m, h: m(h, cos, sin),
+        )  # fmt: skip
+        with torch.no_grad():
+            hidden = [layer(h, cos, sin)[0] for h in hidden]
+    return lam
+
+
+def _w8a8(lam: NavLAM, calib: Batches) -> NavLAM:
+    from edgenav.quant.int8 import quantize_model_w8a8  # QUANT's INT8 PTQ
+
+    _fp16(lam, calib)
+    return quantize_model_w8a8(lam, calib, targets=DECODER_LINEARS, forward=lambda m, b: m(*b))
+
+
+WEIGHTS: dict[str, Callable[[NavLAM, Batches], NavLAM]] = {
+    "fp16": _fp16,
+    "nf4": _nf4,
+    "gptq4": _gptq4,
+    "w8a8": _w8a8,
+}
+NEEDS_CALIBRATION = ("gptq4", "w8a8")
+
+
+def build_variant(
+    name: str,
+    arch: str = "nano",
+    checkpoint: str | None = None,
+    calib: Batches | None = None,
+    exit_layers: Iterable[int] = (6, 12, 18),
+    seed: int = 0,
+) -> NavLAM:
+    """The variant's model: float LAM (+ checkpoint) -> quantized decoder -> adapters."""
+    variant = get_variant(name)
+    lam = build_lam(arch, tuple(exit_layers), seed=seed)
+    if checkpoint is not None:
+        load_checkpoint(lam, checkpoint)
+    if variant.weights in NEEDS_CALIBRATION and calib is None:
+        calib = calibration_batches(lam, seed=seed)
+    lam = WEIGHTS[variant.weights](lam, calib or [])
+    if variant.adapters == "lora":
+        add_lora(lam, r=LORA["r"], alpha=LORA["alpha"], targets=LORA["targets"])
+    lam.variant = variant
+    return lam.eval()
+
+
+def variant_policy(
+    lam: NavLAM, calib: Batches | None = None, tau: float = DEE_TAU, budget=STATIC_BUDGET
+) -> ExitPolicy:
+    """The variant's exit policy; static thresholds are calibrated on ``calib`` for the budget."""
+    kind = lam.variant.exits
+    if kind == "dee":
+        return make_policy("dee", tau=tau)
+    if kind == "static":
+        with torch.no_grad():
+            logits = torch.cat([lam(*b) for b in (calib or calibration_batches(lam))])
+        return calibrate_static(logits, lam.exit_layers, lam.num_layers, budget * lam.num_layers)
+    return make_policy(kind)
