@@ -208,7 +208,7 @@ class Family:
     notch_p: float = 0.0  # probability of an L-shaped footprint
     clutter: tuple[int, int] = (0, 0)  # floor boxes per scene
     extra_plants: tuple[int, int] = (0, 0)
-    extra_door_p: float = 0.3  # chance of a second door between two adjacent hubs/public rooms
+    extra_door_p: float = 0.3  # chance of an extra door per hub on an adjacent pair
 
 
 FAMILIES: dict[str, Family] = {
@@ -308,8 +308,9 @@ def _footprint(fam: Family, rng: np.random.Generator) -> np.ndarray:
 
 
 def _choose_doors(labels: np.ndarray, types: list[str], fam: Family, rng) -> dict:
-    """{(room_a, room_b): (orientation, r, c)}: a door per room towards a preferred neighbour,
-    extra doors between hubs, then a repair until every room is reachable."""
+    """{(room_a, room_b): (orientation, r, c)}: each non-hub room opens to its cheapest
+    neighbour (hubs first), hubs get extra doors, then a repair adds the cheapest door between
+    components until every room is reachable."""
     padded = np.pad(labels, 1, constant_values=-1)
     shared: dict[tuple[int, int], list[tuple[str, int, int]]] = {}
     rows, cols = labels.shape
@@ -334,15 +335,8 @@ def _choose_doors(labels: np.ndarray, types: list[str], fam: Family, rng) -> dic
         if options and not hub[room]:
             pair = min(options, key=cost)
             doors.setdefault(pair, shared[pair][rng.integers(len(shared[pair]))])
-    for pair, edges in shared.items():
-        if (
-            hub[pair[0]]
-            and hub[pair[1]]
-            and (pair not in doors)
-            and rng.random() < 0.5 + 0.5 * (len(doors) == 0)
-        ):
-            doors[pair] = edges[rng.integers(len(edges))]
-        elif pair not in doors and rng.random() < fam.extra_door_p * (hub[pair[0]] or hub[pair[1]]):
+    for pair, edges in shared.items():  # extra doors: hubs open to more of their neighbours
+        if pair not in doors and rng.random() < fam.extra_door_p * (hub[pair[0]] + hub[pair[1]]):
             doors[pair] = edges[rng.integers(len(edges))]
     while True:  # reachability repair
         comp = _components(len(types), doors)
