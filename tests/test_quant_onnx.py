@@ -11,9 +11,11 @@ from edgenav.errors import EdgeNavError
 from edgenav.quant import (
     GPTQLinear,
     add_lora,
+    calibrate,
     dequantized_copy,
     gptq_quantize_model,
     map_folded_weights,
+    quantize_model_int8,
     quantize_model_nf4,
     quantize_onnx_linears,
     quantized_weights,
@@ -70,6 +72,29 @@ def test_gptq_matmulnbits_matches_torch_module(group):
     attrs = {a.name: onnx.helper.get_attribute_value(a) for a in down.attribute}
     assert attrs == {"K": 384, "N": 128, "bits": 4, "block_size": 128 if group == 128 else 512}
     assert rel_err(run_ort(graph, {"x": x.numpy()}), ref) < 2e-5
+
+
+@pytest.mark.parametrize("static", [True, False])
+def test_int8_qdq_and_matmulinteger_match_torch_module(static):
+    calib = [inputs(4, 16, 128, seed=s) for s in range(2)]
+    scales = calibrate(toy(), calib) if static else None
+    model = quantize_model_int8(toy(), scales)
+    x = inputs(2, 5, 128, seed=7)
+    with torch.no_grad():
+        ref = model(x).numpy()
+    graph = quantize_onnx_linears(export(dequantized_copy(model), x), quantized_weights(model))
+    onnx.checker.check_model(graph)
+    ops = op_types(graph)
+    if static:
+        assert ops.count("QuantizeLinear") == 8 and ops.count("DequantizeLinear") == 16
+    else:
+        assert ops.count("DynamicQuantizeLinear") == 8 and ops.count("MatMulInteger") == 8
+    w = {t.name: t for t in graph.graph.initializer}["down_proj.weight.W"]
+    assert w.data_type == onnx.TensorProto.INT8 and list(w.dims) == [384, 128]
+    out = run_ort(graph, {"x": x.numpy()})
+    # Same integer codes up to rare one-step rounding ties: int8 tolerance, not float's.
+    assert rel_err(out, ref) < 1e-3
+    assert np.mean(np.abs(out - ref) <= 1e-5 * np.abs(ref).max()) > 0.95
 
 
 def test_folded_transposed_initializers():

@@ -1,6 +1,7 @@
 """Quantization for EdgeNav-QE: NF4 (bitsandbytes) + LoRA (peft), INT8 w8a8, GPTQ 4-bit,
 and the ONNX rewrite that turns quantized linears into onnxruntime's quantized operators."""
 
+from edgenav.quant.checkpoint import load_quantized, save_quantized
 from edgenav.quant.gptq import (
     GPTQLinear,
     GPTQWeight,
@@ -32,6 +33,8 @@ from edgenav.quant.onnx_ops import ONNX_SCHEMES, map_folded_weights, quantize_on
 from edgenav.quant.views import dequantized_copy, quantized_weights
 
 __all__ = [
+    "load_quantized",
+    "save_quantized",
     "CLIP_METHODS",
     "Int8Weight",
     "QuantLinear",
