@@ -75,14 +75,14 @@ def run_episode(agent: Agent, env, episode=None, seed: int | None = None) -> dic
 def evaluate(agent: Agent, env, episodes, seed: int | None = None) -> dict:
     """Mean Habitat metrics over ``episodes`` (habitat.Benchmark.local_evaluate) + env speed.
 
-    steps_per_s counts every env step (motion + metrics + render) against wall time spent
-    inside env.reset/env.step only, so the agent's own thinking time is excluded.
+    steps_per_s counts env steps (motion + measures + render) against the wall time spent
+    inside env.step only, so the agent's own thinking time and scene loading are excluded.
     """
     episodes = list(episodes)
     base = env.unwrapped
     base.reset_timers()
     rows = []
-    for i, ep in enumerate(tqdm(episodes, desc="episodes", unit="ep", leave=False)):
+    for i, ep in enumerate(tqdm(episodes, desc="episodes", unit="ep", leave=False, disable=None)):
         info = run_episode(agent, env, ep, seed=None if seed is None else seed + i)
         rows.append([float(info[k]) for k in METRIC_KEYS])
     mean = np.mean(rows, axis=0) if rows else np.full(len(METRIC_KEYS), np.nan)

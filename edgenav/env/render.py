@@ -20,7 +20,7 @@ import numpy as np
 
 from edgenav.errors import EdgeNavError
 
-SHADE_LEVELS = 32  # distance shading is quantised so RGB is one palette lookup per pixel
+SHADE_LEVELS = 64  # distance shading is quantised so RGB is one palette lookup per pixel
 SHADE_FAR_M = 8.0  # distance at which shading reaches its darkest level
 SHADE_MIN = 0.35  # brightness kept at SHADE_FAR_M
 
