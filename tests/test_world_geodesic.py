@@ -45,7 +45,7 @@ def test_open_room_field_within_3_percent_of_euclidean(src):
     assert (which[s.navigable] == 0).all()
 
 
-def _convex_block_polygon(box, rho, n=64):
+def _convex_block_polygon(box, rho, n=32):
     """The box inflated by a disc of radius rho, as a circumscribed convex polygon (CCW)."""
     x0, z0, x1, z1 = box
     big = rho / math.cos(math.pi / n)
@@ -59,34 +59,30 @@ def _convex_block_polygon(box, rho, n=64):
 
 
 def _crosses_interior(a, b, poly, eps=1e-9):
-    """Cyrus-Beck: does segment ab pass through the open convex polygon?"""
-    t0, t1 = 0.0, 1.0
-    d = b - a
-    for p, q in zip(poly, np.roll(poly, -1, axis=0), strict=True):
-        normal = np.array([q[1] - p[1], -(q[0] - p[0])])  # outward for CCW order
-        num, den = normal @ (p - a), normal @ d
-        if abs(den) < 1e-15:
-            if num <= eps:
-                return False
-            continue
-        t = num / den
-        if den < 0:
-            t0 = max(t0, t)
-        else:
-            t1 = min(t1, t)
+    """Cyrus-Beck: does segment ab pass through the open convex polygon (CCW)?"""
+    edge = np.roll(poly, -1, axis=0) - poly
+    normal = np.stack([edge[:, 1], -edge[:, 0]], axis=1)  # outward
+    num = np.einsum("ij,ij->i", normal, poly - a)
+    den = normal @ (b - a)
+    flat = np.abs(den) < 1e-15
+    if (flat & (num <= eps)).any():
+        return False
+    t = num[~flat] / den[~flat]
+    t0 = max(0.0, t[den[~flat] < 0].max(initial=0.0))
+    t1 = min(1.0, t[den[~flat] > 0].min(initial=1.0))
     return t1 - t0 > eps
 
 
-def visibility_graph_distance(a, b, poly):
-    """Exact shortest path around one convex obstacle: a visibility graph over its corners."""
-    nodes = np.vstack([a, b, poly])
+def visibility_graph_distances(a, targets, poly):
+    """Exact shortest paths around one convex obstacle: a visibility graph over its corners."""
+    nodes = np.vstack([a[None], targets, poly])
     n = len(nodes)
     w = np.zeros((n, n))
     for i in range(n):
         for j in range(i + 1, n):
             if not _crosses_interior(nodes[i], nodes[j], poly):
                 w[i, j] = w[j, i] = np.linalg.norm(nodes[i] - nodes[j]) + 1e-12
-    return dijkstra(w, indices=0)[1]
+    return dijkstra(w, indices=0)[1 : 1 + len(targets)]
 
 
 def test_wall_room_field_within_3_percent_of_visibility_graph():
@@ -97,12 +93,14 @@ def test_wall_room_field_within_3_percent_of_visibility_graph():
     field, _ = grid.distance_field(np.array([s.world_to_cell(*src)]))
     # The wall joins the border, so the reference obstacle extends far beyond it (no way over).
     poly = _convex_block_polygon((wall[0], -50.0, wall[2], wall[3]), ERODED_RADIUS_M)
-    errs = []
-    for tx, tz in [(7.525, 2.025), (6.025, 1.025), (8.525, 6.525), (5.525, 4.025), (9.025, 0.925)]:
-        exact = visibility_graph_distance(np.array(src), np.array([tx, tz]), poly)
-        assert exact > math.dist(src, (tx, tz)) + 0.3  # the wall really is in the way
-        got = float(field[s.world_to_cell(tx, tz)])
-        errs.append((got - exact) / exact)
+    targets = np.array(
+        [(7.525, 2.025), (6.025, 1.025), (8.525, 6.525), (5.525, 4.025), (9.025, 0.925)]
+    )
+    exact = visibility_graph_distances(np.array(src), targets, poly)
+    straight = np.hypot(*(targets - np.array(src)).T)
+    assert (exact > straight + 0.3).all()  # the wall really is in the way
+    got = np.array([field[s.world_to_cell(*t)] for t in targets])
+    errs = (got - exact) / exact
     assert max(abs(e) for e in errs) < TOL, errs
 
 

@@ -23,7 +23,6 @@ import numpy as np
 
 from edgenav.env.geodesic import distance_at
 from edgenav.env.scene import (
-    ERODED_RADIUS_M,
     FORWARD_STEP_M,
     MOVE_FORWARD,
     STOP,
@@ -69,8 +68,7 @@ class GreedyGeodesicFollower:
         for a in prim[:-1]:
             yaw = turn(yaw, a)
         nx, nz, collided = move_forward(self.scene, x, z, yaw)
-        r, c = self.scene.world_to_cell(nx, nz)
-        edge = float(self.scene.clearance[r, c]) - ERODED_RADIUS_M
+        edge = self.scene.edge_clearance(nx, nz)
         n = len(prim) - 1
         after = self._geo(nx, nz)
         return (

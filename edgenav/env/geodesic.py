@@ -30,7 +30,7 @@ from scipy import ndimage
 from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from edgenav.env.scene import CAMERA_HEIGHT_M, ERODED_RADIUS_M, Instance, Scene
+from edgenav.env.scene import CAMERA_HEIGHT_M, Instance, Scene
 
 VIEW_POINT_RADIUS_M = 1.0  # "within 1.0 m of the object"
 VIEW_POINT_STRIDE = 2  # cells: view points on a 0.1 m grid
@@ -237,12 +237,6 @@ class NavGrid:
         ccn = ndimage.mean(cc, lab, idx)
         d = np.hypot(rr - cr[lab - 1], cc - ccn[lab - 1]) * self.scene.cell_m
         return np.concatenate([[0.0], ndimage.maximum(d, lab, idx)])
-
-    def clearance_to_edge(self, x: float, z: float) -> float:
-        """Distance (m) from a point to the navigable area's edge (habitat-sim's
-        distance_to_closest_obstacle on the eroded navmesh)."""
-        r, c = self.scene.world_to_cell(x, z)
-        return float(self.scene.clearance[r, c]) - ERODED_RADIUS_M
 
 
 def distance_at(dist: np.ndarray, scene: Scene, x: float, z: float) -> float:

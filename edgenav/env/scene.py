@@ -145,11 +145,11 @@ class Scene:
         rows, cols = self.navigable.shape
         return 0 <= r < rows and 0 <= c < cols and bool(self.navigable[r, c])
 
-    def snap(self, x: float, z: float) -> tuple[float, float]:
-        """Centre of the cell containing (x, z)."""
+    def edge_clearance(self, x: float, z: float) -> float:
+        """Distance (m) from a point to the navigable area's edge: habitat-sim's
+        ``distance_to_closest_obstacle`` on the eroded navmesh (the expert's clearance term)."""
         r, c = self.world_to_cell(x, z)
-        wx, wz = self.cell_to_world(r, c)
-        return float(wx), float(wz)
+        return float(self.clearance[r, c]) - ERODED_RADIUS_M
 
     def instance(self, instance_id: int) -> Instance:
         return self.instances[instance_id - 1]
