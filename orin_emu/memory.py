@@ -8,8 +8,9 @@ and the activations alive at the worst moment of the kernel order.
 
 Activation liveness: a kernel's output is allocated when it runs and freed after its last reader
 in the same segment pass; outputs nobody in the pass reads are the pass's results and stay alive
-through the next pass (which consumes them). Rank-4 results of a decoder pass are its present
-key/value ([B, kv_heads, past + seq, head_dim]) and are counted as KV cache instead.
+through the next pass (which consumes them). A decoder pass's ``present_key``/``present_value``
+(the exporters' names for the new cache, [B, kv_heads, past + seq, head_dim]) are the KV cache
+and counted as such, not as activations.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from dataclasses import dataclass
 from orin_emu.ir import Kernel
 
 GB = 1e9
+KV_PREFIX = "present"  # present_key / present_value
 
 
 @dataclass(frozen=True)
@@ -56,15 +58,14 @@ class MemoryReport:
         }
 
 
-def _results(kernels: Sequence[Kernel]) -> list:
-    """Outputs of a pass that no kernel of the same pass reads."""
-    read = {t.name for k in kernels for t in k.inputs}
-    return [t for k in kernels for t in k.outputs if t.name not in read and not t.is_weight]
-
-
 def kv_outputs(kernels: Sequence[Kernel]) -> list:
-    """The present key/value tensors of a decoder pass (rank-4 results, see module docstring)."""
-    return [t for t in _results(kernels) if len(t.shape) == 4]
+    """The present key/value tensors a decoder pass writes (see the module docstring)."""
+    seen: dict[str, object] = {}
+    for k in kernels:
+        for t in k.outputs:
+            if t.name.startswith(KV_PREFIX) and not t.is_weight:
+                seen[t.name] = t
+    return list(seen.values())
 
 
 def activation_peak(passes: Sequence[Sequence[Kernel]], kv_passes: Sequence[bool]) -> int:
