@@ -45,7 +45,8 @@ QUANTIZED_OPS = {
 ANCHORS = {"gemm", "conv", "attention"}
 REDUCTIONS = {"reduce", "norm", "softmax"}
 POINTWISE = {"elementwise", "quant", "copy"}
-LAYOUT_OPS = {"Transpose", "Expand"}  # fused attention reads Q/K/V in any layout, GQA natively
+# fused attention reads Q/K/V in any layout and slice of a packed QKV, and GQA heads natively
+LAYOUT_OPS = {"Transpose", "Expand", "Gather", "Slice"}
 W4_GROUP = 128  # w4a16: one FP16 scale per 128 weights along K (AWQ/GPTQ default group)
 NF4_BLOCK, NF4_BLOCK2 = 64, 256  # bitsandbytes blocksize and the double-quant block of absmax
 LAUNCH_CLASS = {"gemm": "gemm", "conv": "gemm", "attention": "attention"}
@@ -216,7 +217,7 @@ def _units(nodes: Sequence[OpNode], fused: bool, split_nf4: bool) -> list[_Unit]
             reader_kinds.setdefault(t.name, set()).add(node.kind)
     for node in nodes:
         node = _rename(node, alias)
-        if node.kind == "view":
+        if node.kind == "view" or _noop_cast(node):
             if node.inputs and node.outputs and not node.inputs[0].is_weight:
                 alias[node.outputs[0].name] = node.inputs[0].name
             continue
@@ -228,6 +229,16 @@ def _units(nodes: Sequence[OpNode], fused: bool, split_nf4: bool) -> list[_Unit]
             node = _fold_dequant(node, dq_inputs)
         out.extend(_nf4_split(node) if split_nf4 and _is_nf4(node) else (node,))
     return [_Unit(n, i) for i, n in enumerate(out)]
+
+
+def _noop_cast(node: OpNode) -> bool:
+    """A Cast to the dtype it already has (an FP32 island after re-pricing to FP16) is a view."""
+    return (
+        node.op_type in ("Cast", "CastLike")
+        and bool(node.inputs)
+        and bool(node.outputs)
+        and node.inputs[0].dtype == node.outputs[0].dtype
+    )
 
 
 def _rename(node: OpNode, alias: dict[str, str]) -> OpNode:
@@ -357,14 +368,15 @@ def _is_act_matmul(u: _Unit) -> bool:
     return u.node.kind == "gemm" and not any(t.is_weight for t in u.node.inputs)
 
 
-def _walk_back(s: _Unit, units, producers, hops: int = 4) -> list[int] | None:
+def _walk_back(s: _Unit, units, producers, hops: int = 6) -> list[int] | None:
+    """Follow the score tensor (the largest single-use input) back to the QK^T matmul."""
     path, cur = [], s
     for _ in range(hops):
-        acts = [producers[t.name] for t in cur.node.inputs if t.name in producers]
-        acts = [p for p in acts if len(units[p].consumers) == 1]  # a shared mask is an input
-        if not acts:
+        acts = [t for t in cur.node.inputs if t.name in producers]
+        acts = [t for t in acts if len(units[producers[t.name]].consumers) == 1]
+        if not acts:  # a mask shared by several layers is an input, not part of the chain
             return None
-        prev = units[acts[0]]
+        prev = units[producers[max(acts, key=lambda t: t.nbytes).name]]
         path.append(prev.index)
         if _is_act_matmul(prev):
             return path
@@ -374,7 +386,7 @@ def _walk_back(s: _Unit, units, producers, hops: int = 4) -> list[int] | None:
     return None
 
 
-def _walk_forward(s: _Unit, units, hops: int = 3) -> list[int] | None:
+def _walk_forward(s: _Unit, units, hops: int = 4) -> list[int] | None:
     path, cur = [], s
     for _ in range(hops):
         if len(cur.consumers) != 1:

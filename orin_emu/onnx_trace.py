@@ -60,6 +60,7 @@ NEVER_FOLD = {
     "DynamicQuantizeMatMul",
 }
 SHAPE_OPS = {"Shape", "Size"}
+TYPE_ONLY_SECOND = {"CastLike"}  # the second input only lends its dtype
 STRIP_ABOVE = 1024  # integer initializers up to this size keep their data (shape arithmetic)
 _INT_TYPES = {2, 3, 4, 5, 6, 7, 12, 13}
 _ONNX_DTYPES = {
@@ -170,8 +171,9 @@ def constant_tensors(proto: onnx.ModelProto, weights: set[str]) -> tuple[set[str
     const = set(weights) | {""}
     folded: set[str] = set()
     for idx, node in enumerate(proto.graph.node):
+        data = node.input[:1] if node.op_type in TYPE_ONLY_SECOND else node.input
         foldable = node.op_type not in NEVER_FOLD and (
-            node.op_type in SHAPE_OPS or all(i in const for i in node.input)
+            node.op_type in SHAPE_OPS or all(i in const for i in data)
         )
         if foldable:
             const.update(node.output)
@@ -188,13 +190,18 @@ def _check_priceable(proto: onnx.ModelProto, weights: set[str]) -> None:
 
 
 def _fold_constants(proto: onnx.ModelProto) -> onnx.ModelProto:
-    """Fold shape arithmetic once dims are bound (onnxscript's optimizer), so every Reshape
-    target and reduction axis is a constant that ONNX shape inference can use."""
-    from onnxscript import optimizer
+    """Fold shape arithmetic once dims are bound (onnxscript's constant folder, without its
+    slow rewrite rules), so every Reshape target and reduction axis is a constant ONNX shape
+    inference can use."""
+    from onnxscript import ir
+    from onnxscript.optimizer import fold_constants_ir, remove_unused_nodes
 
     try:
-        return optimizer.optimize(proto)
-    except Exception:  # an optimizer failure only costs shape coverage; inference reports gaps
+        model = ir.serde.deserialize_model(proto)
+        fold_constants_ir(model)
+        remove_unused_nodes(model)
+        return ir.serde.serialize_model(model)
+    except Exception:  # a folding failure only costs shape coverage; inference reports gaps
         return proto
 
 

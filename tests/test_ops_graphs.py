@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import functools
+import tempfile
+from pathlib import Path
+
 import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
@@ -62,7 +66,15 @@ def attention_chain_model(heads=4, seq=5, total=8, hd=16):
 
 def tiny_llama_onnx(path, d=32, f=64, heads=4, layers=2, weightless=True):
     """A Llama-style stack (RMSNorm, q/k/v/o, softmax attention with a KV cache, SwiGLU MLP)
-    exported with torch.onnx.export(dynamo=True); symbolic dims 'seq' and 'past'."""
+    exported with torch.onnx.export(dynamo=True); symbolic dims 'seq' and 'past'. The export
+    is done once per process and shape (it dominates the OPS tests' time)."""
+    path = Path(path)
+    path.write_bytes(_tiny_llama_bytes(d, f, heads, layers, weightless))
+    return path
+
+
+@functools.cache
+def _tiny_llama_bytes(d, f, heads, layers, weightless) -> bytes:
     import torch
     from torch import nn
 
@@ -127,7 +139,9 @@ def tiny_llama_onnx(path, d=32, f=64, heads=4, layers=2, weightless=True):
         dynamic_shapes={"x": {1: seq}, "past_k": {2: past}, "past_v": {2: past}},
         verbose=False,
     )
-    program.save(
-        str(path), include_initializers=not weightless, keep_initializers_as_inputs=weightless
-    )
-    return path
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "tiny.onnx"
+        program.save(
+            str(out), include_initializers=not weightless, keep_initializers_as_inputs=weightless
+        )
+        return out.read_bytes()
