@@ -156,9 +156,10 @@ def backbone_segments(ctx: ExportContext) -> list[Segment]:
     cfg, bb, seq = ctx.text, ctx.backbone, ctx.seq
     ids = ctx.tensor(1, seq, dtype=torch.int64)
     hidden = ctx.tensor(1, seq, cfg.hidden_size)
-    past = ctx.tensor(1, cfg.num_key_value_heads, EXAMPLE_PAST, cfg.head_dim)
+    # Distinct tensors per input: torch.export merges inputs that are the same object.
+    key, value = (ctx.tensor(1, cfg.num_key_value_heads, EXAMPLE_PAST, cfg.head_dim) for _ in "kv")
     cos, sin = (ctx.tensor(1, seq, cfg.head_dim) for _ in range(2))
-    dec_inputs = {"hidden": hidden, "cos": cos, "sin": sin, "past_key": past, "past_value": past}
+    dec_inputs = {"hidden": hidden, "cos": cos, "sin": sin, "past_key": key, "past_value": value}
     dec_dynamic = {"hidden": {1: "seq"}, "cos": {1: "seq"}, "sin": {1: "seq"},
                    "past_key": {2: "past"}, "past_value": {2: "past"}}  # fmt: skip
     dec_outputs = ("hidden_out", "present_key", "present_value")
@@ -217,6 +218,49 @@ def _normalise_dims(model: onnx.ModelProto) -> None:
 
 
 @contextlib.contextmanager
+def _shared_torchlib_registry():
+    """Build torch.onnx's torchlib registry once per process instead of once per export.
+
+    ``torch.onnx.export`` re-parses ~1000 onnxscript functions on every call (about 3 s, most
+    of a small segment's export time). The registry is read-only unless a custom translation
+    table is passed, which we never do. Speed only: if torch moves this private class, the
+    patch is skipped and exports are just slower.
+    """
+    try:
+        from torch.onnx._internal.exporter._registration import ONNXRegistry
+    except ImportError:
+        yield
+        return
+    original = ONNXRegistry.__dict__["from_torchlib"]
+
+    def cached(*args, opset_version=None, **kwargs):
+        key = opset_version
+        if key not in _REGISTRIES:
+            kw = {} if opset_version is None else {"opset_version": opset_version}
+            _REGISTRIES[key] = original.__func__(ONNXRegistry, **kw)
+        return _REGISTRIES[key]
+
+    ONNXRegistry.from_torchlib = staticmethod(cached)
+    try:
+        yield
+    finally:
+        ONNXRegistry.from_torchlib = original
+
+
+_REGISTRIES: dict = {}
+# Node metadata that is bulky and machine-specific (source paths): dropped so graphs stay small
+# and hash the same on every clone. ``namespace`` and the module scopes are kept (attribution).
+DROP_NODE_METADATA = ("pkg.torch.onnx.stack_trace", "pkg.torch.onnx.fx_node")
+
+
+def _strip_node_metadata(model: onnx.ModelProto) -> None:
+    for node in model.graph.node:
+        keep = [p for p in node.metadata_props if p.key not in DROP_NODE_METADATA]
+        del node.metadata_props[:]
+        node.metadata_props.extend(keep)
+
+
+@contextlib.contextmanager
 def _quiet_exporter():
     """Silence the exporter's deprecation chatter and its 'torchvision not installed' notes."""
     log = logging.getLogger("torch.onnx._internal.exporter._registration")
@@ -236,7 +280,7 @@ def _quiet_exporter():
 
 def trace_graph(seg: Segment, weightless: bool) -> onnx.ModelProto:
     """torch.export one segment to ONNX and shape-infer every intermediate."""
-    with tempfile.TemporaryDirectory() as tmp, _quiet_exporter():
+    with tempfile.TemporaryDirectory() as tmp, _quiet_exporter(), _shared_torchlib_registry():
         program = torch.onnx.export(
             seg.module.eval(),
             tuple(seg.inputs.values()),
@@ -251,6 +295,7 @@ def trace_graph(seg: Segment, weightless: bool) -> onnx.ModelProto:
         keep = {"include_initializers": not weightless, "keep_initializers_as_inputs": weightless}
         program.save(raw, **keep)
         model = onnx.load(raw)
+    _strip_node_metadata(model)
     _normalise_dims(model)
     return onnx.shape_inference.infer_shapes(model, strict_mode=True, data_prop=True)
 
