@@ -100,10 +100,10 @@ class ObjectNavEnv(gym.Env):
         return obs, self._info()
 
     def step(self, action):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         if self.sim is None:
             raise EdgeNavError("ObjectNavEnv.step() called before reset()")
-        if not self.action_space.contains(action):
+        if not (isinstance(action, int | np.integer) and 0 <= action < len(ACTIONS)):
             raise EdgeNavError(f"action {action!r} is not one of {dict(enumerate(ACTIONS))}")
         self.sim.step(int(action))  # raises after the episode ended
         obs = self._observe()
@@ -116,6 +116,7 @@ class ObjectNavEnv(gym.Env):
         truncated = not terminated and self.sim.steps >= self.sim.max_steps
         self._steps += 1
         self._time_s += time.perf_counter() - t0
+        self._cpu_s += time.process_time() - c0
         return obs, float(reward), terminated, truncated, self._info()
 
     def render(self):
@@ -185,13 +186,15 @@ class ObjectNavEnv(gym.Env):
         return self._follower.next_action(*self.sim.position, self.sim.yaw)
 
     def reset_timers(self) -> None:
-        self._time_s = self._render_s = 0.0
+        self._time_s = self._cpu_s = self._render_s = 0.0
         self._steps = self._renders = 0
 
     def timing(self) -> dict[str, float]:
         """steps_per_s (steps per second of wall time inside step(): motion, measures and
-        all sensors) and render_ms_mean (raycaster time per frame, resets included)."""
+        all sensors), the same in process CPU time (what one core gives on a shared machine)
+        and render_ms_mean (raycaster wall time per frame, resets included)."""
         return {
             "steps_per_s": self._steps / self._time_s if self._time_s else 0.0,
+            "steps_per_s_cpu": self._steps / self._cpu_s if self._cpu_s else 0.0,
             "render_ms_mean": 1e3 * self._render_s / self._renders if self._renders else 0.0,
         }
