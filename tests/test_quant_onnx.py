@@ -4,7 +4,7 @@ import numpy as np
 import onnx
 import pytest
 import torch
-from test_quant_toys import export, inputs, op_types, rel_err, run_ort, toy
+from test_quant_toys import export, inputs, op_types, rel_err, run_ort, toy, toy_graph
 from torch import nn
 
 from edgenav.errors import EdgeNavError
@@ -58,13 +58,14 @@ def test_nf4_lora_kept_as_low_rank_matmuls():
 @pytest.mark.parametrize("group", [128, -1])
 def test_gptq_matmulnbits_matches_torch_module(group):
     calib = [inputs(4, 16, 128, seed=s) for s in range(2)]
-    model = gptq_quantize_model(toy(), calib, group_size=group)
+    method = "gptq" if group == 128 else "rtn"  # same GPTQWeight layout; GPTQ itself is slower
+    model = gptq_quantize_model(toy(), calib, group_size=group, method=method)
     x = inputs(2, 5, 128, seed=7)
     with torch.no_grad():
         ref = model(x).numpy()
     weights = quantized_weights(model)
     assert len(weights) == 8 and all(isinstance(m, GPTQLinear) for m in [model.down_proj])
-    graph = quantize_onnx_linears(export(dequantized_copy(model), x), weights)
+    graph = quantize_onnx_linears(toy_graph(2, 5, 128), weights)
     onnx.checker.check_model(graph)
     nodes = [n for n in graph.graph.node if n.op_type == "MatMulNBits"]
     assert len(nodes) == 8
@@ -82,7 +83,7 @@ def test_int8_qdq_and_matmulinteger_match_torch_module(static):
     x = inputs(2, 5, 128, seed=7)
     with torch.no_grad():
         ref = model(x).numpy()
-    graph = quantize_onnx_linears(export(dequantized_copy(model), x), quantized_weights(model))
+    graph = quantize_onnx_linears(toy_graph(2, 5, 128), quantized_weights(model))
     onnx.checker.check_model(graph)
     ops = op_types(graph)
     if static:
@@ -140,8 +141,7 @@ def test_weightless_graph_same_operators_and_runs(tmp_path):
 
 def test_bad_requests_are_errors():
     model = quantize_model_nf4(toy())
-    x = torch.randn(3, 128)
-    graph = export(dequantized_copy(model), x)
+    graph = toy_graph(2, 5, 128)
     with pytest.raises(EdgeNavError, match="not in the graph"):
         quantize_onnx_linears(graph, {"nope.weight": quantized_weights(model)["q_proj.weight"]})
     with pytest.raises(EdgeNavError, match="is 128x384 in the graph"):

@@ -1,5 +1,6 @@
 """Small Llama-shaped models and ONNX helpers shared by the quant tests (plus their own check)."""
 
+import functools
 import warnings
 
 import numpy as np
@@ -47,6 +48,17 @@ def export(model: nn.Module, x: torch.Tensor, optimize: bool = False) -> onnx.Mo
         return torch.onnx.export(model, (x,), dynamo=True, optimize=optimize).model_proto
 
 
+@functools.cache
+def _float_graph(shape: tuple[int, ...]) -> bytes:
+    return export(toy(), torch.zeros(shape)).SerializeToString()
+
+
+def toy_graph(*shape: int) -> onnx.ModelProto:
+    """The float toy's exported graph (cached per input shape). Quantizing every linear replaces
+    all its weights, so it stands for `export(dequantized_copy(q))` of any quantized toy `q`."""
+    return onnx.ModelProto.FromString(_float_graph(shape))
+
+
 def run_ort(model: onnx.ModelProto, feeds: dict) -> np.ndarray:
     sess = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
     return sess.run(None, feeds)[0]
@@ -64,4 +76,4 @@ def rel_err(a, b) -> float:
 def test_toy_float_export_matches_torch():
     model, x = toy(), inputs(2, 5, 128)
     with torch.no_grad():
-        assert rel_err(run_ort(export(model, x), {"x": x.numpy()}), model(x).numpy()) < 1e-5
+        assert rel_err(run_ort(toy_graph(2, 5, 128), {"x": x.numpy()}), model(x).numpy()) < 1e-5
