@@ -31,6 +31,7 @@ from edgenav.model.checkpoint import load_checkpoint
 from edgenav.model.lam import NavLAM, build_lam, random_observations
 from edgenav.model.policies import ExitPolicy, calibrate_static, make_policy
 from edgenav.quant import add_lora, gptq_quantize_model, quantize_model_nf4
+from edgenav.quant.int8 import calibrate, quantize_model_int8
 
 DECODER_LINEARS = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
 LORA = {"r": 64, "alpha": 16, "targets": ("q_proj", "v_proj")}  # the paper's adapters
@@ -108,10 +109,11 @@ def _gptq4(lam: NavLAM, calib: Batches) -> NavLAM:
 
 
 def _w8a8(lam: NavLAM, calib: Batches) -> NavLAM:
-    from edgenav.quant.int8 import quantize_model_w8a8  # QUANT's INT8 PTQ
-
+    """Static w8a8: per-channel int8 weights, one calibrated (MSE clip) scale per linear input."""
     _fp16(lam, calib)
-    return quantize_model_w8a8(lam, calib, targets=DECODER_LINEARS, forward=lambda m, b: m(*b))
+    forward = lambda m, b: m(*b)  # noqa: E731
+    scales = calibrate(lam, calib, method="mse", targets=DECODER_LINEARS, forward=forward)
+    return quantize_model_int8(lam, scales, targets=DECODER_LINEARS)
 
 
 WEIGHTS: dict[str, Callable[[NavLAM, Batches], NavLAM]] = {
