@@ -368,30 +368,14 @@ def _is_act_matmul(u: _Unit) -> bool:
     return u.node.kind == "gemm" and not any(t.is_weight for t in u.node.inputs)
 
 
-def _walk_back(s: _Unit, units, producers, hops: int = 6) -> list[int] | None:
-    """Follow the score tensor (the largest single-use input) back to the QK^T matmul."""
+def _walk(s: _Unit, step, hops: int = 6) -> list[int] | None:
+    """Units from ``s`` along ``step`` through pointwise ops to an activation x activation
+    matmul (QK^T backwards, PV forwards); None when the chain is anything else."""
     path, cur = [], s
     for _ in range(hops):
-        acts = [t for t in cur.node.inputs if t.name in producers]
-        acts = [t for t in acts if len(units[producers[t.name]].consumers) == 1]
-        if not acts:  # a mask shared by several layers is an input, not part of the chain
+        nxt = step(cur)
+        if nxt is None:
             return None
-        prev = units[producers[max(acts, key=lambda t: t.nbytes).name]]
-        path.append(prev.index)
-        if _is_act_matmul(prev):
-            return path
-        if prev.node.kind != "elementwise":
-            return None
-        cur = prev
-    return None
-
-
-def _walk_forward(s: _Unit, units, hops: int = 4) -> list[int] | None:
-    path, cur = [], s
-    for _ in range(hops):
-        if len(cur.consumers) != 1:
-            return None
-        nxt = units[next(iter(cur.consumers))]
         path.append(nxt.index)
         if _is_act_matmul(nxt):
             return path
@@ -399,6 +383,23 @@ def _walk_forward(s: _Unit, units, hops: int = 4) -> list[int] | None:
             return None
         cur = nxt
     return None
+
+
+def _walk_back(s: _Unit, units, producers) -> list[int] | None:
+    def step(cur: _Unit) -> _Unit | None:
+        """The score tensor: the largest single-use input (a shared mask is just an input)."""
+        acts = [t for t in cur.node.inputs if t.name in producers]
+        acts = [t for t in acts if len(units[producers[t.name]].consumers) == 1]
+        return units[producers[max(acts, key=lambda t: t.nbytes).name]] if acts else None
+
+    return _walk(s, step)
+
+
+def _walk_forward(s: _Unit, units) -> list[int] | None:
+    def step(cur: _Unit) -> _Unit | None:
+        return units[next(iter(cur.consumers))] if len(cur.consumers) == 1 else None
+
+    return _walk(s, step)
 
 
 def _layout_inputs(u: _Unit, units, producers) -> list[int]:

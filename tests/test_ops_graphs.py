@@ -46,6 +46,45 @@ def matmul_model(m=8, k=32, n=16, seq_param=None):
     )
 
 
+def bnb4_model(n: int, k: int, bs: int) -> onnx.ModelProto:
+    """One com.microsoft MatMulBnb4 (NF4) of an [N, K] weight, tokens on the symbolic 'seq'."""
+    node = helper.make_node(
+        "MatMulBnb4",
+        ["x", "b", "absmax"],
+        ["y"],
+        name="q4",
+        domain="com.microsoft",
+        K=k,
+        N=n,
+        block_size=bs,
+        quant_type=1,
+    )
+    inits = [
+        weight("b", ((n * k + 1) // 2,), np.uint8),
+        weight("absmax", ((n * k + bs - 1) // bs,), np.float32),
+    ]
+    return model([node], [("x", F16, [1, "seq", k])], [("y", F16, [1, "seq", n])], inits, ms=True)
+
+
+def qdq_model() -> onnx.ModelProto:
+    """Relu -> static QDQ on the activation, DequantizeLinear on a per-channel INT8 weight ->
+    MatMul: the form quantize_static writes and TensorRT builds INT8 GEMMs from."""
+    inits = [
+        numpy_helper.from_array(np.array(0.1, np.float32), "xs"),
+        numpy_helper.from_array(np.array(0, np.int8), "xz"),
+        weight("wq", (32, 16), np.int8),
+        weight("ws", (16,), np.float32),
+    ]
+    nodes = [
+        helper.make_node("Relu", ["x"], ["h"], name="act"),
+        helper.make_node("QuantizeLinear", ["h", "xs", "xz"], ["hq"], name="q"),
+        helper.make_node("DequantizeLinear", ["hq", "xs", "xz"], ["hd"], name="dqx"),
+        helper.make_node("DequantizeLinear", ["wq", "ws"], ["wd"], name="dqw", axis=1),
+        helper.make_node("MatMul", ["hd", "wd"], ["y"], name="mm"),
+    ]
+    return model(nodes, [("x", F32, [1, 4, 32])], [("y", F32, [1, 4, 16])], inits)
+
+
 def attention_chain_model(heads=4, seq=5, total=8, hd=16):
     """Q @ K^T -> Softmax -> @ V as plain nodes (what a torch export of SDPA-free code gives)."""
     return model(

@@ -9,7 +9,16 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from onnx import helper, numpy_helper
-from test_ops_graphs import F16, F32, attention_chain_model, matmul_model, model, tiny_llama_onnx
+from test_ops_graphs import (
+    F16,
+    F32,
+    attention_chain_model,
+    bnb4_model,
+    matmul_model,
+    model,
+    qdq_model,
+    tiny_llama_onnx,
+)
 from test_ops_graphs import weight as make_weight
 
 from orin_emu.errors import EmuError
@@ -79,28 +88,7 @@ def test_views_launch_no_kernels():
 
 
 def bnb4_nodes(m, n=48, k=64, bs=64):
-    graph = model(
-        [
-            helper.make_node(
-                "MatMulBnb4",
-                ["x", "b", "absmax"],
-                ["y"],
-                name="q4",
-                domain="com.microsoft",
-                K=k,
-                N=n,
-                block_size=bs,
-                quant_type=1,
-            )
-        ],
-        [("x", F16, [1, "seq", k])],
-        [("y", F16, [1, "seq", n])],
-        [
-            make_weight("b", ((n * k + 1) // 2,), np.uint8),
-            make_weight("absmax", ((n * k + bs - 1) // bs,), np.float32),
-        ],
-        ms=True,
-    )
+    graph = bnb4_model(n, k, bs)
     return trace_onnx(graph, {"seq": m})
 
 
@@ -172,25 +160,7 @@ def test_prequantized_graph_is_priced_as_is():
 
 
 def test_qdq_folds_into_int8_gemm():
-    inits = [
-        numpy_helper.from_array(np.array(0.1, np.float32), "xs"),
-        numpy_helper.from_array(np.array(0, np.int8), "xz"),
-        make_weight("wq", (32, 16), np.int8),
-        make_weight("ws", (16,), np.float32),
-    ]
-    m = model(
-        [
-            helper.make_node("Relu", ["x"], ["h"], name="act"),
-            helper.make_node("QuantizeLinear", ["h", "xs", "xz"], ["hq"], name="q"),
-            helper.make_node("DequantizeLinear", ["hq", "xs", "xz"], ["hd"], name="dqx"),
-            helper.make_node("DequantizeLinear", ["wq", "ws"], ["wd"], name="dqw", axis=1),
-            helper.make_node("MatMul", ["hd", "wd"], ["y"], name="mm"),
-        ],
-        [("x", F32, [1, 4, 32])],
-        [("y", F32, [1, 4, 16])],
-        inits,
-    )
-    nodes = trace_onnx(m)
+    nodes = trace_onnx(qdq_model())
     trt = lower(nodes, "tensorrt")
     assert [k.kind for k in trt] == ["elementwise", "gemm"]
     gemm = trt[1]

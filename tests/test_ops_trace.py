@@ -12,8 +12,10 @@ from test_ops_graphs import (
     F16,
     F32,
     attention_chain_model,
+    bnb4_model,
     matmul_model,
     model,
+    qdq_model,
     tiny_llama_onnx,
     weight,
 )
@@ -129,28 +131,7 @@ def test_attention_ops_match_the_chain():
 
 @pytest.mark.parametrize("n,k,bs", [(48, 64, 64), (7, 30, 64), (33, 100, 32)])
 def test_matmul_bnb4_bytes_exact(n, k, bs):
-    m = model(
-        [
-            helper.make_node(
-                "MatMulBnb4",
-                ["x", "b", "absmax"],
-                ["y"],
-                name="q4",
-                domain="com.microsoft",
-                K=k,
-                N=n,
-                block_size=bs,
-                quant_type=1,
-            )
-        ],
-        [("x", F16, [1, "seq", k])],
-        [("y", F16, [1, "seq", n])],
-        [
-            weight("b", ((n * k + 1) // 2,), np.uint8),
-            weight("absmax", ((n * k + bs - 1) // bs,), np.float32),
-        ],
-        ms=True,
-    )
+    m = bnb4_model(n, k, bs)
     (node,) = trace_onnx(m, {"seq": 3})
     assert node.weight_bytes == math.ceil(n * k / 2) + 4 * math.ceil(n * k / bs)
     assert node.flops == 2 * 3 * n * k and node.gemm_mnk == (3, n, k)
@@ -210,28 +191,10 @@ def test_dynamic_int8_matmul_integer():
 
 
 def test_qdq_weight_dequantize_is_not_folded():
-    inits = [
-        numpy_helper.from_array(np.array(0.1, np.float32), "xs"),
-        numpy_helper.from_array(np.array(0, np.int8), "xz"),
-        weight("wq", (32, 16), np.int8),
-        weight("ws", (16,), np.float32),
-    ]
-    m = model(
-        [
-            helper.make_node("QuantizeLinear", ["x", "xs", "xz"], ["xq"], name="q"),
-            helper.make_node("DequantizeLinear", ["xq", "xs", "xz"], ["xd"], name="dqx"),
-            helper.make_node("DequantizeLinear", ["wq", "ws"], ["wd"], name="dqw", axis=1),
-            helper.make_node("MatMul", ["xd", "wd"], ["y"], name="mm"),
-        ],
-        [("x", F32, [1, 4, 32])],
-        [("y", F32, [1, 4, 16])],
-        inits,
-    )
-    nodes = trace_onnx(m)
-    assert [n.kind for n in nodes] == ["quant", "dequant", "dequant", "gemm"]
-    dqw = only(nodes, "MatMul")
-    assert dqw.weight_bytes == 0  # reads the dequantized tensor, produced at run time
-    assert nodes[2].weight_bytes == 32 * 16 + 16 * 4
+    nodes = trace_onnx(qdq_model())
+    assert [n.kind for n in nodes] == ["elementwise", "quant", "dequant", "dequant", "gemm"]
+    assert only(nodes, "MatMul").weight_bytes == 0  # reads the tensor dequantized at run time
+    assert nodes[3].weight_bytes == 32 * 16 + 16 * 4
     assert stored_weight_bytes(nodes) == 32 * 16 + 16 * 4 + 4 + 1
 
 
