@@ -43,7 +43,7 @@ def reference(boxes, x, z, yaw, cam):
             for axis, lim in ((0, 2), (0, -2), (1, 2), (1, -2)):  # walls
                 if d[axis] != 0 and (t := (lim - o[axis]) / d[axis]) > 0:
                     best, best_id = min((best, best_id), (t, WALL))
-            t = (H_CEIL - CAM_H) / v if v > 0 else CAM_H / -v  # ceiling / floor
+            t = (H_CEIL - CAM_H) / v if v > 0 else CAM_H / -v if v < 0 else np.inf
             if t < best:
                 best, best_id = t, 0
             for x0, z0, x1, z1, lo, hi in boxes:
@@ -76,14 +76,16 @@ def test_depth_is_planar_distance_to_facing_wall():
     assert (obs["semantic"][cam.height // 2] == WALL).all()
 
 
-@pytest.mark.parametrize("yaw", [0.3, np.pi / 4, -2.0, np.pi])
-def test_depth_and_ids_match_3d_reference(yaw):
+@pytest.mark.parametrize(
+    "yaw, size", [(0.3, (32, 24)), (np.pi / 4, (32, 24)), (-2.0, (33, 25)), (np.pi, (32, 24))]
+)
+def test_depth_and_ids_match_3d_reference(yaw, size):
     boxes = [(-0.6, -1.4, 0.2, -0.9, 0.0, 0.45), (0.9, 0.5, 1.5, 1.2, 1.0, 1.6)]
-    cam = CameraConfig(width=32, height=24, max_depth=10.0)
+    cam = CameraConfig(width=size[0], height=size[1], max_depth=10.0)
     obs = Raycaster(room(boxes), cam).render(0.1, 0.2, yaw)
     ref_depth, ref_ids = reference(boxes, 0.1, 0.2, yaw, cam)
     sem = obs["semantic"][..., 0]
-    assert (sem == ref_ids).mean() > 0.99
+    assert (sem == ref_ids).mean() > 0.995  # a pixel centre exactly on an edge may differ
     ok = sem == ref_ids
     np.testing.assert_allclose(metres(obs, cam)[ok], np.clip(ref_depth[ok], 0.5, 10.0), atol=2e-3)
 

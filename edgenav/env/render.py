@@ -23,6 +23,7 @@ from edgenav.errors import EdgeNavError
 SHADE_LEVELS = 64  # distance shading is quantised so RGB is one palette lookup per pixel
 SHADE_FAR_M = 8.0  # distance at which shading reaches its darkest level
 SHADE_MIN = 0.35  # brightness kept at SHADE_FAR_M
+FACE_SHADE = 0.8  # horizontal faces (tops of low furniture) are drawn a little darker
 
 
 @dataclass(frozen=True)
@@ -140,13 +141,18 @@ class Raycaster:
         self.floor_slot, self.ceiling_slot = n, n + 1
 
     def _prepare_palette(self) -> None:
+        """Slots: instance ids, floor, ceiling; then the same again, darker, for horizontal
+        box faces (so a sofa's top reads apart from its front). Each slot has SHADE_LEVELS."""
         levels = np.arange(SHADE_LEVELS) / (SHADE_LEVELS - 1)
         shade = 1.0 - (1.0 - SHADE_MIN) * levels
         g = self.geometry
         colours = np.vstack([g.colours, [g.floor_colour, g.ceiling_colour]]).astype(np.float64)
+        colours = np.vstack([colours, colours * FACE_SHADE])
         self.palette = (colours[:, None, :] * shade[None, :, None]).round().astype(np.uint8)
         self.palette = self.palette.reshape(-1, 3)
-        self.slot_semantic = np.concatenate([np.arange(len(g.colours)), [0, 0]]).astype(np.int32)
+        ids = np.concatenate([np.arange(len(g.colours)), [0, 0]]).astype(np.int32)
+        self.face_slot_offset = len(ids)
+        self.slot_semantic = np.concatenate([ids, ids])
 
     def _hits(self, x: float, z: float, yaw: float) -> tuple[np.ndarray, np.ndarray]:
         """Planar depth [W, S'] of every column's ray on every segment in view (inf = miss).
@@ -254,7 +260,8 @@ class Raycaster:
         a = np.where(any_cov & ~face, t_k, 0.0).astype(np.float32)
         b = np.where(face, edge, np.where(any_cov, 0.0, bg_b)).astype(np.float32)
         bg_slot = np.where(up, self.ceiling_slot, self.floor_slot)
-        slot = np.where(any_cov, self.seg_ids[s_k], bg_slot).astype(np.int32)
+        slot = np.where(any_cov, self.seg_ids[s_k] + face * self.face_slot_offset, bg_slot)
+        slot = slot.astype(np.int32)
         return a, b, slot
 
     def _entered(self, tk: np.ndarray, seg: np.ndarray) -> np.ndarray:
