@@ -154,11 +154,14 @@ def _to_fp16(node: OpNode, weights: bool) -> OpNode:
 
 
 def _plain_weight(node: OpNode) -> TensorUse | None:
-    """The weight operand of a MatMul/Gemm/Conv node (B or W), if it is a float weight."""
+    """The weight operand of a MatMul/Gemm/Conv node (B or W), if it is a float weight.
+
+    LoRA adapters (peft's ``lora_A``/``lora_B`` names) stay FP16, as QLoRA keeps them."""
     if node.kind not in ("gemm", "conv") or node.gemm_mnk is None or len(node.inputs) < 2:
         return None
     w = node.inputs[1]
-    return w if w.is_weight and w.dtype in _FLOAT and len(w.shape) >= 2 else None
+    plain = w.is_weight and w.dtype in _FLOAT and len(w.shape) >= 2
+    return w if plain and "lora_" not in w.name else None
 
 
 def _quantize_node(x: TensorUse, consumer: OpNode, out: list[OpNode]) -> TensorUse:

@@ -60,6 +60,8 @@ NEVER_FOLD = {
     "DynamicQuantizeMatMul",
 }
 SHAPE_OPS = {"Shape", "Size"}
+# folded ops that keep a weight's data (layout or dtype only): their output is that weight
+SAME_DATA_OPS = {"Transpose", "Cast", "Reshape", "Identity", "Squeeze", "Unsqueeze", "Flatten"}
 TYPE_ONLY_SECOND = {"CastLike"}  # the second input only lends its dtype
 STRIP_ABOVE = 1024  # integer initializers up to this size keep their data (shape arithmetic)
 _INT_TYPES = {2, 3, 4, 5, 6, 7, 12, 13}
@@ -351,10 +353,33 @@ def trace_onnx(
     meta = {p.key: p.value for p in proto.metadata_props}
     default_segment = meta.get(SEGMENT_KEY, segment)
     needed = _needed(inferred)
-    return [
+    nodes = [
         _trace_node(node, idx, shapes, const, folded, needed, default_segment, label)
         for idx, node in enumerate(inferred.graph.node)
     ]
+    return _name_weights_by_origin(nodes)
+
+
+def _name_weights_by_origin(nodes: list[OpNode]) -> list[OpNode]:
+    """A GEMM reads ``Transpose(q_proj.weight)`` folded at build time: call that constant by
+    the parameter's name, so precision rules can see it and weights count once by name."""
+    origin: dict[str, str] = {}
+    out = []
+    for node in nodes:
+        if node.kind == "view":
+            src = node.inputs[0] if node.inputs else None
+            if src is not None and src.is_weight and node.op_type in SAME_DATA_OPS:
+                origin[node.outputs[0].name] = origin.get(src.name, src.name)
+            out.append(node)
+            continue
+        if any(t.name in origin for t in node.inputs):
+            ins = tuple(
+                dataclasses.replace(t, name=origin[t.name]) if t.name in origin else t
+                for t in node.inputs
+            )
+            node = dataclasses.replace(node, inputs=ins)
+        out.append(node)
+    return out
 
 
 def _tensor(name: str, shapes: dict, const: set[str], node: str, label: str) -> TensorUse:

@@ -208,3 +208,21 @@ def test_fusion_conserves_flops_and_saves_bytes(m, k, n, n2):
     assert math.isclose(sum(x.flops for x in trt), sum(x.flops for x in eager))
     assert len(trt) == 2 and len(eager) == 4
     assert dram(eager) - dram(trt) == 4 * m * n * 2  # a, ab written and read once more each
+
+
+def test_lora_adapters_stay_fp16_and_weights_keep_param_names(tmp_path):
+    """The dynamo export reads Transpose(param); the trace names it after the parameter."""
+    nodes = trace_onnx(tiny_llama_onnx(tmp_path / "t.onnx", d=D, f=F), {"seq": 2, "past": 1})
+    names = {t.name for n in nodes if n.kind == "gemm" for t in n.inputs if t.is_weight}
+    assert "layers.0.q_proj.weight" in names and "layers.1.down_proj.weight" in names
+    lora = model(
+        [
+            helper.make_node("MatMul", ["x", "q.lora_A.weight"], ["a"], name="lora_a"),
+            helper.make_node("MatMul", ["x", "q.weight"], ["y"], name="base"),
+        ],
+        [("x", F16, [1, 4, 32])],
+        [("a", F16, [1, 4, 8]), ("y", F16, [1, 4, 16])],
+        [make_weight("q.lora_A.weight", (32, 8)), make_weight("q.weight", (32, 16))],
+    )
+    a, base = reprice_weights(trace_onnx(lora), "nf4")
+    assert a.weight_bytes == 32 * 8 * 2 and base.weight_bytes < 32 * 16
