@@ -13,10 +13,12 @@ from edgenav.quant import (
     add_lora,
     lora_layers,
     merge_lora,
+    model_weight_bytes,
     nf4_module_bytes,
     nf4_stored_bytes,
     nf4_weight,
     quantize_model_nf4,
+    stored_bytes,
 )
 
 
@@ -81,6 +83,20 @@ def test_stored_bytes_exact():
     overhead_bits = (nf4_stored_bytes(n) - n / 2) * 8 / n
     assert abs(overhead_bits - 0.127) < 0.001
     assert nf4_stored_bytes(n, double_quant=False) - n // 2 == 4 * n // 64  # 0.5 bit/param
+
+
+def test_model_weight_bytes():
+    model = add_lora(quantize_model_nf4(toy(), skip=("head",)), r=8, alpha=16)
+    shapes = [(128, 128)] * 4 + [(384, 128)] * 2 + [(128, 384)]
+    lora = 2 * 8 * (128 + 128)  # A [8, 128] + B [128, 8] on q and v
+    floats = 128 + 4 * 128 + 4 + lora  # q bias, head weight + bias, adapters
+    expect = sum(nf4_stored_bytes(n * k) for n, k in shapes) + 4 * floats
+    assert model_weight_bytes(model) == expect
+    assert stored_bytes("nf4", 4096, 4096) == nf4_stored_bytes(4096 * 4096)
+    assert stored_bytes("gptq4", 4096, 4096) == 4096 * 2048 + 4096 * 32 * 2 + 4096 * 16
+    assert stored_bytes("w8a8", 4096, 4096) == 4096 * 4096 + 4 * 4096 + 4
+    with pytest.raises(EdgeNavError, match="unknown scheme"):
+        stored_bytes("int3", 8, 8)
 
 
 def test_unknown_target_is_an_error():

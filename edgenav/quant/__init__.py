@@ -30,9 +30,18 @@ from edgenav.quant.nf4 import (
     select_linears,
 )
 from edgenav.quant.onnx_ops import ONNX_SCHEMES, map_folded_weights, quantize_onnx_linears
-from edgenav.quant.views import dequantized_copy, quantized_weights
+from edgenav.quant.views import (
+    STORED_BYTES,
+    dequantized_copy,
+    model_weight_bytes,
+    quantized_weights,
+    stored_bytes,
+)
 
 __all__ = [
+    "STORED_BYTES",
+    "model_weight_bytes",
+    "stored_bytes",
     "load_quantized",
     "save_quantized",
     "CLIP_METHODS",

@@ -44,6 +44,12 @@ def unpack_nibbles(packed: torch.Tensor, m: int) -> torch.Tensor:
     return both.reshape(*packed.shape[:-1], -1)[..., :m]
 
 
+def gptq_stored_bytes(n: int, k: int, group_size: int = 128) -> int:
+    """Packed 4-bit codes + fp16 scale and 4-bit zero point per (row, group)."""
+    groups = 1 if group_size == -1 else -(-k // group_size)
+    return n * -(-k // 2) + n * groups * 2 + n * -(-groups // 2)
+
+
 @dataclass(frozen=True)
 class GPTQWeight:
     """A 4-bit weight: W[n, k] = scales[n, g] * (q[n, k] - zeros[n, g]), g = k // group."""
@@ -72,7 +78,7 @@ class GPTQWeight:
         return expand(self.scales.float()) * (q - expand(self.zeros().float()))
 
     def stored_bytes(self) -> int:
-        return self.qweight.numel() + 2 * self.scales.numel() + self.qzeros.numel()
+        return gptq_stored_bytes(*self.shape, self.group_size)
 
 
 def _grid(w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -32,6 +32,11 @@ QMAX = 127
 HIST_BINS = 2048
 
 
+def int8_stored_bytes(n: int, k: int, static: bool = True) -> int:
+    """int8 codes + a float32 scale per output channel (+ the float32 activation scale)."""
+    return n * k + 4 * n + (4 if static else 0)
+
+
 @dataclass(frozen=True)
 class Int8Weight:
     """W[n, k] = w_scale[n] * qweight[n, k]; act_scale None means dynamic activations."""
@@ -49,7 +54,7 @@ class Int8Weight:
         return self.qweight.float() * self.w_scale[:, None]
 
     def stored_bytes(self) -> int:
-        return self.qweight.numel() + 4 * self.w_scale.numel() + (4 if self.act_scale else 0)
+        return int8_stored_bytes(*self.shape, self.act_scale is not None)
 
 
 def quantize_weight_int8(weight: torch.Tensor, act_scale: float | None = None) -> Int8Weight:
