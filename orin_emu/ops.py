@@ -143,7 +143,7 @@ def _rotary(node: NodeView) -> Cost:
     return Cost("elementwise", 3.0 * numel(node.out()))
 
 
-@register("Range")
+@register("Range", "CumSum")
 def _range(node: NodeView) -> Cost:
     return Cost("elementwise", float(numel(node.out())))
 
@@ -176,7 +176,7 @@ def _scatter(node: NodeView) -> Cost:
 # ---- reductions and normalisations
 REDUCE_FLOPS = {
     **dict.fromkeys("ReduceMean ReduceSum ReduceMax ReduceMin ReduceProd ArgMax ArgMin".split(), 1),
-    **dict.fromkeys("ReduceSumSquare ReduceL2 ReduceL1 ReduceLogSumExp".split(), 2.0),
+    **dict.fromkeys("ReduceSumSquare ReduceL2 ReduceL1 ReduceLogSumExp TopK".split(), 2.0),
 }
 
 
@@ -227,6 +227,20 @@ def _matmul(node: NodeView) -> Cost:
 def _matmul_int8(node: NodeView) -> Cost:
     a, b = _need(node, node.inp(0), "A input"), _need(node, node.inp(1), "B input")
     return _gemm_cost(node, a.shape[-1], b.shape[-1] if len(b.shape) > 1 else 1, "int8")
+
+
+@register("Einsum")
+def _einsum(node: NodeView) -> Cost:
+    """2 FLOPs per point of the full index space (every letter's size multiplied)."""
+    equation = node.attrs["equation"]
+    equation = equation.decode() if isinstance(equation, bytes) else str(equation)
+    lhs = equation.replace(" ", "").split("->")[0]
+    sizes: dict[str, int] = {}
+    for term, t in zip(lhs.split(","), node.inputs, strict=False):
+        letters = term.replace("...", "")
+        dims = t.shape[len(t.shape) - len(letters) :] if t is not None else ()
+        sizes.update(zip(letters, dims, strict=False))
+    return Cost("gemm", 2.0 * math.prod(sizes.values()))
 
 
 @register("Gemm")

@@ -355,3 +355,13 @@ def test_dynamo_export_traced_with_layers(tmp_path):
     attn = sum(n.flops for n in gemms if not n.weight_bytes)
     assert attn == 2 * 2 * (2 * seq * (seq + past) * d)
     assert stored_weight_bytes(nodes) >= 2 * (4 * d * d + 3 * d * f) * 4
+
+
+def test_einsum_flops():
+    m = model(
+        [helper.make_node("Einsum", ["a", "b"], ["y"], name="e", equation="bij,bjk->bik")],
+        [("a", F16, [2, 3, 4]), ("b", F16, [2, 4, 5])],
+        [("y", F16, [2, 3, 5])],
+    )
+    (node,) = trace_onnx(m)
+    assert node.flops == 2 * 2 * 3 * 4 * 5 and node.kind == "gemm"
