@@ -206,10 +206,12 @@ def test_bad_export_options(tmp_path, arch, kwargs, match):
 
 
 def test_bad_extra_segments_fail_before_writing(tmp_path):
+    """Bad hooks fail before anything is written; an earlier export in the folder survives."""
+    (tmp_path / "manifest.json").write_text("{}")
     orphan = [Segment("exit_9", "exit_head", None, onnx="nowhere.onnx")]
     with pytest.raises(EdgeNavError, match="no segment with a module exports nowhere.onnx"):
         export_segments(TEXT, tmp_path, extra_segments=lambda ctx: orphan)
     twice = [Segment("embed", "embed", nn.Identity())]
     with pytest.raises(EdgeNavError, match="'embed' appears twice"):
         export_segments(TEXT, tmp_path, extra_segments=lambda ctx: twice)
-    assert not list(tmp_path.glob("*.onnx"))
+    assert not list(tmp_path.glob("*.onnx")) and (tmp_path / "manifest.json").read_text() == "{}"

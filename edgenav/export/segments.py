@@ -46,10 +46,10 @@ from edgenav.arch.config import ArchConfig, LlamaConfig, VLAConfig, load_arch, t
 from edgenav.arch.llama import LlamaBackbone, LlamaForCausalLM
 from edgenav.arch.vla import PrismaticVLA
 from edgenav.errors import EdgeNavError
+from orin_emu.lowering import PRECISIONS  # the stored weight formats orin_emu prices
 from orin_emu.onnx_trace import ACTIVATION_INPUTS_KEY, SEGMENT_KEY
 
 FORMAT = "orin-emu-segments/1"
-PRECISIONS = ("fp16", "w8a8", "w8a16", "w4a16", "nf4")  # the stored formats orin_emu prices
 DEFAULT_PROMPT = {"vla": 24, "llm": 128}  # example prompt lengths (the emulator rebinds seq)
 EXAMPLE_PAST = 4  # traced cache length; not 0/1, which torch.export would specialise on
 KEY_FILE = ".export-key"
@@ -432,16 +432,17 @@ def export_segments(
         key = _export_key(cfg, options)
         if _is_cached(out, key):
             return out / "manifest.json"
-    (out / KEY_FILE).unlink(missing_ok=True)  # a half-written export must not look cached
-
     if model is None:
         model = _build_model(cfg, weightless, dtype, seed)
     device = torch.device("meta") if weightless else torch.device("cpu")
     ctx = ExportContext(cfg, model, device, dtype, tok, weightless)
     segments = vision_segments(ctx) + backbone_segments(ctx)
     segments += extra_segments(ctx) if extra_segments else []
-
     entries = _entries(segments)
+
+    # From here the folder is being rewritten: without key and manifest it never looks complete.
+    (out / KEY_FILE).unlink(missing_ok=True)
+    (out / "manifest.json").unlink(missing_ok=True)
     _export_all(segments, out, weightless, post_process)
     manifest = {
         "format": FORMAT,
