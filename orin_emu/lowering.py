@@ -464,9 +464,11 @@ def _is_attention(group: list[_Unit]) -> bool:
 
 
 def _append_in_place(concat: OpNode, producers: dict[str, int], reads: dict[str, TensorUse]) -> int:
-    """A Concat onto a caller-provided activation (the KV cache) writes only the new rows."""
+    """A Concat onto the caller's KV cache (a graph input named past*/cache*) writes only the
+    new rows: fused runtimes keep a preallocated cache and append in place."""
     for t in concat.inputs:
-        if t.name not in producers and not t.is_weight and len(t.shape) >= 3 and t.name in reads:
+        cache = any(word in t.name.lower() for word in ("past", "cache"))
+        if cache and t.name not in producers and not t.is_weight and t.name in reads:
             del reads[t.name]
             return t.nbytes
     return 0
