@@ -337,6 +337,7 @@ class Simulator:
         }
         self._slice_s = cfs_slice_s(self.cores)
         self._costs: dict[tuple[int, float, bool], tuple[float, float, float]] = {}
+        self._base_w: dict[tuple[bool, float], float] = {}
         self.rec = Recorder(plan.steps)
 
     # -- setup -------------------------------------------------------------------------------
@@ -392,10 +393,13 @@ class Simulator:
         The inference thread holds one core throughout a step (CUDA's default sync spins);
         a burst adds every online core and its DRAM stream.
         """
-        busy = 1 + (self.cores if background else 0)
-        bg_bytes = self.cores * BG_DRAM_GBS_PER_CORE * 1e9 if background else 0.0
-        act = Activity(cpu_cores_busy=busy, dram_bytes_per_s=bg_bytes)
-        return module_power_w(self.profile, self.mode, self.clock, act)
+        key = (background, self.clock)
+        if key not in self._base_w:
+            busy = 1 + (self.cores if background else 0)
+            bg_bytes = self.cores * BG_DRAM_GBS_PER_CORE * 1e9 if background else 0.0
+            act = Activity(cpu_cores_busy=busy, dram_bytes_per_s=bg_bytes)
+            self._base_w[key] = module_power_w(self.profile, self.mode, self.clock, act)
+        return self._base_w[key]
 
     def _governor(self) -> simpy.events.Event:
         """Each DVFS interval: last interval's power -> thermal model -> GPU clock."""
@@ -425,45 +429,49 @@ class Simulator:
         return sync + (wait * self._slice_s if (hit and self.bg_on) else 0.0)
 
     def _inference(self, detailed_steps: int) -> simpy.events.Event:
-        env, rec, plan = self.env, self.rec, self.plan
-        jitter, hit, wait = self._draws()
+        """The inference thread: steps, each a route of chunks (one event per chunk)."""
+        env, rec, plan, meter = self.env, self.rec, self.plan, self.meter
+        jitter, hit, wait = (a.tolist() for a in self._draws())  # lists index faster
         period = self.cfg.period_ms * 1e-3 if self.cfg.period_ms else None
         own_w = self._base_power_w(False)  # a step's own energy leaves the background out
-        chunks = plan.chunks
-        for step, route in enumerate(plan.step_routes):
+        phase = [(c.prefill_tokens > 0, c.decode_tokens > 0) for c in plan.chunks]
+        latency, energy_j, flops_n, prefill, decode = [], [], [], [], []
+        cost, sync_s, timeout = self._cost, self._sync_s, env.timeout
+        for step, route in enumerate(plan.step_routes.tolist()):
             if period is not None and env.now < step * period:
-                self.meter.set(0.0)
-                yield env.timeout(step * period - env.now)
+                meter.set(0.0)
+                yield timeout(step * period - env.now)
             start = env.now
-            energy = flops = 0.0
+            energy = flops = pre = dec = 0.0
             for index in plan.routes[route]:
-                t0, j = env.now, jitter[step, index]
+                t0, j = env.now, jitter[step][index]
+                sync = sync_s(hit[step][index], wait[step][index])  # state at chunk start
                 if step < detailed_steps:
                     joules, work = yield from self._chunk_detailed(index, j, step)
-                else:
-                    drain, joules, work = self._cost(index)
-                    self.meter.set(joules / (drain * j) if drain > 0 else 0.0)
-                    yield env.timeout(drain * j)
-                sync = self._sync_s(hit[step, index], wait[step, index])
-                if step < detailed_steps:
-                    rec.trace.append(
-                        ("cpu", "sync (device-to-host)", env.now, sync, {"chunk": index})
-                    )
-                self.meter.set(0.0)
-                yield env.timeout(sync)
+                    rec.trace.append(("cpu", "sync (device-to-host)", env.now, sync, {}))
+                    meter.set(0.0)
+                    yield timeout(sync)
+                else:  # one event: the pipeline's drain time, then the sync
+                    drain, joules, work = cost(index)
+                    busy = drain * j + sync
+                    meter.set(joules / busy if busy > 0 else 0.0)
+                    yield timeout(busy)
                 energy += joules
                 flops += work
-                chunk = chunks[index]
-                if chunk.prefill_tokens:
-                    rec.prefill_s[step] += env.now - t0
-                if chunk.decode_tokens:
-                    rec.decode_s[step] += env.now - t0
-            latency = env.now - start
-            rec.latency_s[step] = latency
-            rec.energy_j[step] = energy + own_w * latency
-            rec.flops[step] = flops
+                is_prefill, is_decode = phase[index]
+                if is_prefill:
+                    pre += env.now - t0
+                if is_decode:
+                    dec += env.now - t0
+            latency.append(env.now - start)
+            energy_j.append(energy + own_w * latency[-1])
+            flops_n.append(flops)
+            prefill.append(pre)
+            decode.append(dec)
             if period is not None:
                 rec.missed[step] = env.now > (step + 1) * period
+        rec.latency_s[:], rec.energy_j[:], rec.flops[:] = latency, energy_j, flops_n
+        rec.prefill_s[:], rec.decode_s[:] = prefill, decode
 
     def _chunk_detailed(self, index: int, jitter: float, step: int):
         """The same chunk kernel by kernel: the CPU enqueues units, a GPU process drains them."""
