@@ -138,7 +138,7 @@ def write(tmp_path, **changes):
 @pytest.mark.parametrize(
     "changes, words",
     [
-        ({"sliding_windoww": 4}, ["sliding_windoww", "unknown key"]),
+        ({"sliding_window": 4096}, ["sliding_window", "unknown key"]),
         ({"hidden_size": DROP}, ["hidden_size", "missing"]),
         ({"hidden_size": "4096"}, ["hidden_size", "wrong type"]),
         ({"num_hidden_layers": True}, ["num_hidden_layers", "wrong type"]),

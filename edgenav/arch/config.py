@@ -26,8 +26,7 @@ HARMLESS_KEYS = frozenset(
         "_name_or_path", "bos_token_id", "eos_token_id", "pad_token_id", "initializer_range",
         "pretraining_tp", "use_cache", "attention_dropout", "mlp_dropout", "hidden_dropout",
         "output_attentions", "output_hidden_states", "return_dict", "is_decoder",
-        "tokenizer_class", "auto_map", "quantization_config", "layer_types",
-        "max_window_layers", "use_sliding_window", "sliding_window", "name",
+        "tokenizer_class", "auto_map", "quantization_config", "name",
     }
 )  # fmt: skip
 ROPE_TYPES = ("default", "linear", "llama3")
