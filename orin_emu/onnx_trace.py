@@ -16,8 +16,9 @@ inputs without data; a graph input is taken as a weight when
 1. the model's ``metadata_props`` has the key ``orin_emu.activation_inputs`` (comma-separated
    names of the real inputs, e.g. ``"hidden,cos,sin,past_key,past_value"``): every other graph
    input is a weight. This is the convention exporters should use; or, without that key,
-2. its name is a parameter path with a dot (``layers.0.q_proj.weight``, the state-dict names
-   torch exporters write) and all its dims are static. Real inputs must then have dot-free names.
+2. the graph holds no float initializers (it is weightless) and the input's name is a
+   parameter path (``layers.0.q_proj.weight``: the state-dict names torch exporters write; a
+   dot, not ending in a number like torchscript's ``input.1``) with all dims static.
 
 Constant subgraphs (a Transpose or Cast of a weight, Shape arithmetic, a mask built from
 shapes) are folded as a runtime's builder would: such nodes become zero-cost ``view`` nodes and
@@ -65,6 +66,7 @@ SAME_DATA_OPS = {"Transpose", "Cast", "Reshape", "Identity", "Squeeze", "Unsquee
 TYPE_ONLY_SECOND = {"CastLike"}  # the second input only lends its dtype
 STRIP_ABOVE = 1024  # integer initializers up to this size keep their data (shape arithmetic)
 _INT_TYPES = {2, 3, 4, 5, 6, 7, 12, 13}
+_FLOAT_TYPES = {1, 10, 11, 16}
 _ONNX_DTYPES = {
     1: "float32",
     2: "uint8",
@@ -160,12 +162,17 @@ def weight_inputs(proto: onnx.ModelProto) -> set[str]:
     if ACTIVATION_INPUTS_KEY in meta:
         real = {n.strip() for n in meta[ACTIVATION_INPUTS_KEY].split(",") if n.strip()}
         return {i.name for i in graph.input if i.name not in real} | inits
-    return {i.name for i in graph.input if i.name in inits or _looks_like_param(i)} | inits
+    weightless = not any(i.data_type in _FLOAT_TYPES for i in graph.initializer)
+    guessed = {i.name for i in graph.input if weightless and _looks_like_param(i)}
+    return guessed | inits
 
 
 def _looks_like_param(vi: onnx.ValueInfoProto) -> bool:
+    """A state-dict path (``layers.0.q_proj.weight``), not torchscript's ``input.1``."""
     dims = vi.type.tensor_type.shape.dim
-    return "." in vi.name and all(d.HasField("dim_value") for d in dims)
+    last = vi.name.rsplit(".", 1)[-1]
+    static = all(d.HasField("dim_value") for d in dims)
+    return "." in vi.name and not last.isdigit() and static
 
 
 def constant_tensors(proto: onnx.ModelProto, weights: set[str]) -> tuple[set[str], set[str]]:

@@ -270,6 +270,8 @@ def test_weightless_inputs_by_name_or_metadata():
     assert not node.inputs[1].is_weight
     (node,) = trace_onnx(weightless("w", {"orin_emu.activation_inputs": "x"}), {"seq": 4})
     assert node.inputs[1].is_weight
+    (node,) = trace_onnx(weightless("input.1"), {"seq": 4})  # torchscript's input naming
+    assert not node.inputs[1].is_weight
 
 
 def test_unknown_custom_op_names_op_and_node():
