@@ -74,6 +74,19 @@ def test_double_quant_absmax_and_forward_exact():
     assert 0.05 < rel < 0.15  # 4-bit: about 10% relative weight error
 
 
+def test_cpu_repack_trap_is_caught():
+    """With bitsandbytes' AVX512-BF16 path on, an eval forward repacks the bytes in place."""
+    model = quantize_model_nf4(toy(), targets=("q_proj",), cpu_repack=True)
+    before = nf4_weight(model.q_proj)
+    with torch.no_grad():
+        model.q_proj(torch.randn(2, 128))
+    if bnbf.has_avx512bf16():
+        with pytest.raises(EdgeNavError, match="repacked"):
+            nf4_weight(model.q_proj)
+    else:
+        assert torch.equal(nf4_weight(model.q_proj).packed, before.packed)
+
+
 def test_stored_bytes_exact():
     model = quantize_model_nf4(toy(), skip=("head",))
     for mod in (model.q_proj, model.down_proj):

@@ -54,9 +54,10 @@ def select_linears(
 
 
 def replace_module(model: nn.Module, name: str, new: nn.Module) -> None:
-    """Put `new` at qualified `name` inside `model`."""
+    """Put `new` at qualified `name` inside `model`, in the train/eval mode of the old one."""
     parent_name, _, leaf = name.rpartition(".")
     parent = model.get_submodule(parent_name) if parent_name else model
+    new.train(getattr(parent, leaf).training)
     setattr(parent, leaf, new)
 
 
