@@ -178,10 +178,20 @@ def static_thresholds(head_logits: torch.Tensor, fractions: Sequence[float]) -> 
     for k in range(1, heads - 1):
         dist = agreement_distance(head_logits[alive, k], head_logits[alive, k - 1])
         count = min(math.floor(n * fractions[k - 1]), alive.numel())
-        threshold = -math.inf if count == 0 else float(dist.sort().values[count - 1])
+        threshold = _cut(dist.sort().values, count)
         thresholds.append(threshold)
         alive = alive[dist > threshold]
     return [*thresholds, math.inf]
+
+
+def _cut(sorted_dist: torch.Tensor, count: int) -> float:
+    """A threshold that lets exactly the ``count`` smallest pass: midway to the next one, so
+    rounding noise between batched and unbatched runs cannot move a sample across it."""
+    if count == 0:
+        return -math.inf
+    if count == sorted_dist.numel():
+        return float(sorted_dist[-1])
+    return float(sorted_dist[count - 1] + sorted_dist[count]) / 2
 
 
 def calibrate_static(
