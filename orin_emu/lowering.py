@@ -275,7 +275,7 @@ def _nf4_split(node: OpNode) -> tuple[OpNode, ...]:
     m, n, k = node.gemm_mnk
     if m <= 1:
         return (node,)
-    stored = tuple(t for t in node.inputs if t.is_weight)
+    stored = _nf4_tensors(node)
     packed = stored[0]
     fp16 = TensorUse(f"{packed.name}.fp16", (n, k), "float16", 2 * n * k, False)
     dequant = OpNode(
@@ -290,11 +290,19 @@ def _nf4_split(node: OpNode) -> tuple[OpNode, ...]:
         node.segment,
         node.layer,
     )
-    acts = tuple(t for t in node.inputs if not t.is_weight)
+    rest = tuple(t for t in node.inputs if t not in stored)  # activation (+ bias)
     gemm = dataclasses.replace(
-        node, inputs=(acts[0], dataclasses.replace(fp16, is_weight=True), *acts[1:])
+        node, inputs=(rest[0], dataclasses.replace(fp16, is_weight=True), *rest[1:])
     )
     return dequant, gemm
+
+
+def _nf4_tensors(node: OpNode) -> tuple[TensorUse, ...]:
+    """Packed codes first, then their absmax (MatMulBnb4's B and absmax, or a re-priced set)."""
+    if node.op_type == "MatMulBnb4":
+        return node.inputs[1:3]
+    suffixes = (".absmax", ".absmax2")
+    return tuple(t for t in node.inputs if t.dtype == "nf4" or t.name.endswith(suffixes))
 
 
 # ---- fusion

@@ -226,3 +226,15 @@ def test_lora_adapters_stay_fp16_and_weights_keep_param_names(tmp_path):
     )
     a, base = reprice_weights(trace_onnx(lora), "nf4")
     assert a.weight_bytes == 32 * 8 * 2 and base.weight_bytes < 32 * 16
+
+
+def test_nf4_split_keeps_the_bias_on_the_gemm():
+    g = model(
+        [helper.make_node("Gemm", ["a", "b", "c"], ["y"], name="g", transB=1)],
+        [("a", F16, [8, 64])],
+        [("y", F16, [8, 16])],
+        [make_weight("b", (16, 64)), make_weight("c", (16,))],
+    )
+    dequant, gemm = lower(reprice_weights(trace_onnx(g), "nf4"), "tensorrt")
+    assert dequant.bytes_read == 16 * 64 // 2 + 16 * 64 // 64 + 4
+    assert gemm.weight_bytes == 2 * 16 * 64 + 16 * 2
