@@ -78,9 +78,15 @@ def _exit_layers(args: argparse.Namespace, cfg) -> tuple[int, ...]:
     """Exit heads to export: --exit-layers, else the exits a --depth-trace visits."""
     from orin_emu.workload import read_depth_trace
 
-    if args.exit_layers or not args.depth_trace:
-        return tuple(args.exit_layers or ())
     depth = (getattr(cfg, "text", None) or cfg).num_hidden_layers
+    if args.exit_layers or not args.depth_trace:
+        exits = tuple(args.exit_layers or ())
+        if exits and not 1 <= max(exits) < depth:
+            raise EdgeNavError(
+                f"--exit-layers {list(exits)}: exit layer {max(exits)} is not "
+                f"inside {cfg.name}'s depth (exits must be in 1..{depth - 1})"
+            )
+        return exits
     return tuple(sorted({int(v) for v in read_depth_trace(args.depth_trace, depth)} - {depth}))
 
 

@@ -1,0 +1,227 @@
+"""`edgenav emulate` end to end on a tiny exported VLA / Llama / ONNX graph: contract and errors."""
+
+from __future__ import annotations
+
+import json
+
+import onnx
+import pytest
+from onnx import TensorProto, helper
+
+from edgenav.cli import main
+
+TINY_VLA = {
+    "model_type": "openvla",
+    "name": "tiny-vla",
+    "vision_configs": [
+        {
+            "name": "tiny-vit",
+            "hidden_size": 32,
+            "num_hidden_layers": 1,
+            "num_attention_heads": 2,
+            "intermediate_size": 64,
+            "image_size": 32,
+            "patch_size": 8,
+            "num_channels": 3,
+            "layer_norm_eps": 1e-6,
+            "hidden_act": "gelu",
+            "class_token": False,
+            "feature_layer": -1,
+            "qkv_bias": True,
+        }
+    ],
+    "projector_config": {"type": "gelu-mlp", "input_dim": 32, "output_dim": 64},
+    "text_config": {
+        "model_type": "llama",
+        "hidden_size": 64,
+        "intermediate_size": 128,
+        "num_hidden_layers": 4,
+        "num_attention_heads": 4,
+        "num_key_value_heads": 2,
+        "vocab_size": 128,
+        "max_position_embeddings": 256,
+        "rms_norm_eps": 1e-5,
+        "rope_theta": 10000.0,
+        "tie_word_embeddings": False,
+        "hidden_act": "silu",
+    },
+    "n_action_bins": 4,
+}
+CONTRACT = {
+    "latency_ms",
+    "peak_memory_gb",
+    "achieved_tflops",
+    "energy_mj_per_step",
+    "decode_tokens_per_s",
+    "prefill_tokens_per_s",
+    "exit_ratio",
+    "inputs",
+}
+PROFILE = ["--profile", "jetson-agx-orin-64gb"]
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory):
+    """Private caches and the tiny configs, shared by the module (one export each)."""
+    root = tmp_path_factory.mktemp("cli")
+    mp = pytest.MonkeyPatch()
+    mp.setenv("EDGENAV_CACHE", str(root / "edgenav"))
+    mp.setenv("ORIN_EMU_CACHE", str(root / "orin_emu"))
+    vla = root / "tiny-vla" / "config.json"
+    vla.parent.mkdir()
+    vla.write_text(json.dumps(TINY_VLA))
+    llm = root / "tiny-llm" / "config.json"
+    llm.parent.mkdir()
+    llm.write_text(json.dumps({"name": "tiny-llm", **TINY_VLA["text_config"]}))
+    yield {"root": root, "vla": str(vla), "llm": str(llm)}
+    mp.undo()
+
+
+def run(capsys, *argv):
+    try:
+        code = main([str(a) for a in argv])
+    except SystemExit as stop:  # argparse's own errors (invalid choice, bad list)
+        code = stop.code
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def nav(env, *extra):
+    return [
+        "emulate",
+        "--arch",
+        env["vla"],
+        "--precision",
+        "nf4",
+        *PROFILE,
+        "--workload",
+        "nav-step",
+        "--exit-layers",
+        "1,2",
+        "--exit-probs",
+        "0.4,0.2",
+        "--steps",
+        "40",
+        "--cpu-load",
+        "0.5",
+        *extra,
+    ]
+
+
+def test_nav_step_json_contract_and_determinism(env, capsys):
+    code, out, _ = run(capsys, *nav(env, "--json", "--seed", "3"))
+    assert code == 0
+    result = json.loads(out)
+    assert set(result) >= CONTRACT
+    assert set(result["latency_ms"]) == {"mean", "p50", "p95", "p99", "min", "max"}
+    assert result["decode_tokens_per_s"] is None and result["prefill_tokens_per_s"] is None
+    assert set(result["exit_ratio"]["per_exit"]) == {"1", "2"}
+    echo = result["inputs"]
+    assert echo["precision"] == "nf4" and echo["exit_layers"] == [1, 2] and echo["seed"] == 3
+    assert echo["cpu_load"] == 0.5 and echo["power_mode"] == "MAXN" and echo["thermal"] is True
+    assert result["peak_memory_gb"] > 0.6 and result["achieved_tflops"] > 0
+    _, again, _ = run(capsys, *nav(env, "--json", "--seed", "3"))
+    assert again == out
+    _, other, _ = run(capsys, *nav(env, "--json", "--seed", "4"))
+    assert json.loads(other)["latency_ms"] != result["latency_ms"]
+
+
+def test_table_and_trace(env, capsys, tmp_path):
+    trace = tmp_path / "t" / "trace.json"
+    code, out, _ = run(capsys, *nav(env, "--trace-out", trace, "--runtime", "torch-eager"))
+    assert code == 0 and "latency ms" in out and "early exits" in out
+    events = json.loads(trace.read_text())["traceEvents"]
+    assert any(e.get("tid") == 2 and e["ph"] == "X" for e in events)
+
+
+def test_llm_decode_rates(env, capsys):
+    code, out, _ = run(
+        capsys,
+        "emulate",
+        "--arch",
+        env["llm"],
+        "--precision",
+        "w4a16",
+        *PROFILE,
+        "--runtime",
+        "mlc",
+        "--workload",
+        "llm-decode",
+        "--prompt-tokens",
+        "8",
+        "--new-tokens",
+        "6",
+        "--steps",
+        "2",
+        "--json",
+    )
+    assert code == 0
+    result = json.loads(out)
+    assert result["decode_tokens_per_s"] > 0 and result["prefill_tokens_per_s"] > 0
+
+
+def test_single_pass_onnx(env, capsys, tmp_path):
+    x = helper.make_tensor_value_info("x", TensorProto.FLOAT16, [64, 256])
+    y = helper.make_tensor_value_info("y", TensorProto.FLOAT16, [64, 512])
+    w = helper.make_tensor("w", TensorProto.FLOAT16, [256, 512], [0.0] * (256 * 512))
+    graph = helper.make_graph(
+        [helper.make_node("MatMul", ["x", "w"], ["m"]), helper.make_node("Relu", ["m"], ["y"])],
+        "g",
+        [x],
+        [y],
+        [w],
+    )
+    path = tmp_path / "mm.onnx"
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), path)
+    code, out, _ = run(
+        capsys,
+        "emulate",
+        "--onnx",
+        path,
+        *PROFILE,
+        "--workload",
+        "single-pass",
+        "--steps",
+        "5",
+        "--json",
+        "--no-thermal",
+    )
+    assert code == 0 and json.loads(out)["latency_ms"]["mean"] > 0
+
+
+@pytest.mark.parametrize(
+    "extra, where",
+    [
+        (["--cpu-load", "-0.5"], "--cpu-load"),
+        (["--clock-cap", "2"], "--clock-cap"),
+        (["--steps", "0"], "--steps"),
+        (["--power-mode", "TURBO"], "TURBO"),
+        (["--cooling", "liquid-helium"], "liquid-helium"),
+        (["--ambient-c", "400"], "--ambient-c"),
+    ],
+)
+def test_bad_numbers_and_names_exit_2_with_one_line(env, capsys, extra, where):
+    code, out, err = run(capsys, *nav(env, *extra))
+    assert code == 2 and out == ""
+    assert len(err.strip().splitlines()) == 1 and where in err
+
+
+def test_bad_model_inputs(env, capsys, tmp_path):
+    base = ["emulate", *PROFILE, "--workload", "nav-step"]
+    cases = [
+        (["--arch", "no-such-arch"], "no-such-arch"),
+        (["--arch", env["vla"], "--exit-layers", "1,9", "--exit-probs", "0.1,0.1"], "depth"),
+        (["--arch", env["vla"], "--exit-layers", "1,2", "--exit-probs", "0.8,0.5"], "<= 1"),
+        (["--arch", env["vla"], "--profile", "jetson-xavier"], "jetson-xavier"),
+        (["--arch", env["vla"], "--runtime", "tvm"], "tvm"),
+    ]
+    bad_trace = tmp_path / "depth.txt"
+    bad_trace.write_text("1\nfour\n")
+    cases.append((["--arch", env["vla"], "--depth-trace", bad_trace], "depth.txt:2"))
+    broken = tmp_path / "broken.onnx"
+    broken.write_bytes(b"\x08\x07garbage")
+    cases.append((["--onnx", broken, "--workload", "single-pass"], "broken.onnx"))
+    for extra, where in cases:
+        code, out, err = run(capsys, *base, *extra)
+        assert code == 2, (extra, err)
+        assert len(err.strip().splitlines()) == 1 and where in err, (extra, err)
