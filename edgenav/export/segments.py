@@ -233,12 +233,11 @@ def _shared_torchlib_registry():
         return
     original = ONNXRegistry.__dict__["from_torchlib"]
 
-    def cached(*args, opset_version=None, **kwargs):
-        key = opset_version
-        if key not in _REGISTRIES:
+    def cached(opset_version=None):
+        if opset_version not in _REGISTRIES:
             kw = {} if opset_version is None else {"opset_version": opset_version}
-            _REGISTRIES[key] = original.__func__(ONNXRegistry, **kw)
-        return _REGISTRIES[key]
+            _REGISTRIES[opset_version] = original.__func__(ONNXRegistry, **kw)
+        return _REGISTRIES[opset_version]
 
     ONNXRegistry.from_torchlib = staticmethod(cached)
     try:
