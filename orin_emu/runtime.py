@@ -41,6 +41,7 @@ class Runtime:
     sync_us: float  # CPU cost of a device-to-host copy + stream sync of a few bytes
     gpu_gap_us: float = 0.0  # GPU idle between dependent kernels beyond the HW launch latency
     token_us: float = 0.0  # host work per decoded token (sampling, stop check, detokenise)
+    quantized_lm_head: bool = False  # the vocabulary projection is stored in --precision too
     source: str = ""
 
     def unit_cpu_us(self, n_kernels: int) -> float:
@@ -59,6 +60,8 @@ class Runtime:
 #   measured figure for small ops in PyTorch's own overhead benchmarks); ~2x on an A78AE: 20 us.
 # - MLC (TVM relax VM): a packed-function call per kernel, lighter than PyTorch's dispatcher
 #   (assumption 2 us over the launch) and one VM function call per segment (assumption 10 us).
+# - MLC's q4f16 group quantization covers every nn.Linear, lm_head included (mlc-llm
+#   quantization/group_quantization.py), unlike bitsandbytes/TensorRT-LLM which keep it FP16.
 # - A device-to-host sync of a few bytes: cudaMemcpyAsync + cudaStreamSynchronize round trip;
 #   ~10 us on x86 (assumption), ~20 us on the A78AE.
 _DEFAULTS: dict[str, Runtime] = {
@@ -87,6 +90,7 @@ _DEFAULTS: dict[str, Runtime] = {
         segment_us=10.0,
         whole_segment=True,
         sync_us=20.0,
+        quantized_lm_head=True,
         source="assumed: TVM packed call 2 us + launch; gpu_gap_us, token_us fitted",
     ),
 }

@@ -33,6 +33,7 @@ from orin_emu.chrome_trace import write_trace
 from orin_emu.errors import EmuError
 from orin_emu.hardware import KernelTable
 from orin_emu.ir import Kernel
+from orin_emu.lowering import lower, reprice_weights
 from orin_emu.memory import MemoryReport, peak_memory
 from orin_emu.power import Activity, ThermalModel, module_power_w
 from orin_emu.profile import Profile
@@ -177,16 +178,25 @@ class ChunkPricer:
 
     def _exact(self, segment: str, seq: int, past: int) -> list[Kernel]:
         key = (segment, seq, past)
-        if key not in self._kernels:
-            self._kernels[key] = self.model.kernels(
+        if key in self._kernels:
+            return self._kernels[key]
+        role = next((s.get("role") for s in self.model.segments if s["name"] == segment), None)
+        rt = self.runtime.name
+        if self.runtime.quantized_lm_head and role == "lm_head" and self.precision:
+            # SegmentedModel keeps lm_head FP16 (right for bnb/TensorRT); this runtime does not.
+            nodes = reprice_weights(self.model.trace(segment, seq=seq, past=past), self.precision)
+            kernels = lower(nodes, rt, self.nf4_kernel)
+        else:
+            kernels = self.model.kernels(
                 segment,
                 seq=seq,
                 past=past,
-                runtime=self.runtime.name,
+                runtime=rt,
                 precision=self.precision,
                 nf4_kernel=self.nf4_kernel,
             )
-        return self._kernels[key]
+        self._kernels[key] = kernels
+        return kernels
 
     def kernels(self, p: Pass) -> list[Kernel]:
         """The kernels of one pass (interpolated between the KV ends for long decodes)."""

@@ -191,3 +191,14 @@ def test_long_decode_interpolation_matches_exact_pricing(model, profile):
 def test_bad_sim_config(profile, bad):
     with pytest.raises(EmuError):
         SimConfig(profile=profile, **bad)
+
+
+def test_mlc_stores_lm_head_in_the_precision(model, profile):
+    """MLC quantizes the vocabulary projection; TensorRT/bitsandbytes keep it FP16."""
+    plan = build_plan("llm-decode", model, WorkloadOptions(steps=1, new_tokens=2))
+    head = plan.chunks[0].passes[-1]
+    weights = {}
+    for runtime in ("mlc", "tensorrt"):
+        sim = Simulator(model, plan, SimConfig(profile=profile, runtime=runtime, precision="w4a16"))
+        weights[runtime] = sum(k.weight_bytes for k in sim.pricer.kernels(head))
+    assert weights["mlc"] < 0.35 * weights["tensorrt"]

@@ -7,7 +7,7 @@ transformer formulas, so the tests can reason about expected orderings.
 
 from __future__ import annotations
 
-from orin_emu.ir import Kernel, TensorUse
+from orin_emu.ir import Kernel, OpNode, TensorUse
 
 WEIGHT_BYTES = {"fp16": 2.0, "w8a8": 1.0, "w8a16": 1.0, "w4a16": 0.5625, "nf4": 0.5625}
 
@@ -80,7 +80,9 @@ class FakeModel:
 
     def kernels(self, segment, *, seq, past=0, runtime, precision=None, nf4_kernel="bnb"):
         self.calls.append((segment, seq, past, runtime, precision))
-        wb, d = WEIGHT_BYTES[precision or "fp16"], self.d
+        # like SegmentedModel: the vocabulary projection keeps FP16 weights in every format
+        wb = WEIGHT_BYTES["fp16" if segment == "lm_head" else precision or "fp16"]
+        d = self.d
         x = _t(f"{segment}.in", (1, seq, d))
         if segment == "decoder":
             ks, (k1, h) = [], self._norm("ln1", x, segment)
@@ -150,6 +152,24 @@ class FakeModel:
         k1, h = self._norm("head_norm", _t("last", (1, 1, d)), segment)
         k2, _ = self._gemm("head", 1, out_dim, d, wb, h, segment)
         return [k1, k2]
+
+    def trace(self, segment, *, seq, past=0):
+        """The FP16 kernels as ONNX-like nodes (for runtimes that re-price a segment)."""
+        ops = {"gemm": "MatMul", "norm": "ReduceMean", "attention": "Attention"}
+        return [
+            OpNode(
+                k.name,
+                ops.get(k.kind, "Add"),
+                "",
+                k.kind,
+                k.flops,
+                k.inputs,
+                k.outputs,
+                segment=segment,
+                gemm_mnk=k.gemm_mnk,
+            )
+            for k in self.kernels(segment, seq=seq, past=past, runtime="tensorrt")
+        ]
 
     def weight_bytes(self, precision=None):
         out = {}
