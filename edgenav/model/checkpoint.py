@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
@@ -43,22 +44,31 @@ def read_state(path: str | Path) -> dict[str, torch.Tensor]:
 
 def load_checkpoint(model: nn.Module, path: str | Path) -> nn.Module:
     """Load weights that match the model exactly: every key present with the same shape."""
-    state = read_state(path)
-    expected = model.state_dict()
+    return load_state(model, read_state(path), str(path))
+
+
+def load_state(
+    model: nn.Module,
+    state: dict[str, torch.Tensor],
+    where: str,
+    subset: Callable[[str], bool] | None = None,
+) -> nn.Module:
+    """Load ``state`` into the model's keys (those ``subset`` picks); any mismatch is an error."""
+    expected = {k: v for k, v in model.state_dict().items() if subset is None or subset(k)}
     missing = sorted(set(expected) - set(state))
     unexpected = sorted(set(state) - set(expected))
     if missing:
-        raise EdgeNavError(f"checkpoint {path} lacks {len(missing)} key(s), first {missing[0]!r}")
+        raise EdgeNavError(f"checkpoint {where} lacks {len(missing)} key(s), first {missing[0]!r}")
     if unexpected:
         raise EdgeNavError(
-            f"checkpoint {path} has {len(unexpected)} key(s) the config does not, "
+            f"checkpoint {where} has {len(unexpected)} key(s) the config does not, "
             f"first {unexpected[0]!r}"
         )
     for key, value in state.items():
         if value.shape != expected[key].shape:
             raise EdgeNavError(
-                f"checkpoint {path}: {key!r} has shape {list(value.shape)}, "
+                f"checkpoint {where}: {key!r} has shape {list(value.shape)}, "
                 f"the config needs {list(expected[key].shape)}"
             )
-    model.load_state_dict(state)
+    model.load_state_dict(state, strict=subset is None)
     return model

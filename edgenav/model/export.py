@@ -22,6 +22,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import onnx
 import torch
 from torch import nn
@@ -91,6 +92,7 @@ def _decoder_rewrite(weights_kind: str, qweights: dict | None):
     scheme = ONNX_SCHEME[weights_kind]
 
     def post(model: onnx.ModelProto, seg: Segment) -> onnx.ModelProto:
+        _constants_as_tensors(model)
         if seg.role != "decoder" or scheme is None:
             return model
         if qweights is None:  # weightless: declared quantized tensors, no data
@@ -102,6 +104,31 @@ def _decoder_rewrite(weights_kind: str, qweights: dict | None):
         return quantize_onnx_linears(model, layer) if layer else model
 
     return post
+
+
+# Constant attribute -> (numpy dtype, scalar?) of the equivalent ``value`` tensor
+_CONSTANT_FORMS = {
+    "value_int": (np.int64, True),
+    "value_ints": (np.int64, False),
+    "value_float": (np.float32, True),
+    "value_floats": (np.float32, False),
+}
+
+
+def _constants_as_tensors(model: onnx.ModelProto) -> None:
+    """Rewrite Constant(value_ints=...) and friends as Constant(value=tensor), in place.
+
+    Same semantics; onnxruntime's symbolic shape inference (which orin_emu runs on graphs with
+    com.microsoft operators) only reads the ``value`` form.
+    """
+    for node in model.graph.node:
+        if node.op_type != "Constant" or node.attribute[0].name not in _CONSTANT_FORMS:
+            continue
+        dtype, scalar = _CONSTANT_FORMS[node.attribute[0].name]
+        value = np.asarray(onnx.helper.get_attribute_value(node.attribute[0]), dtype=dtype)
+        tensor = onnx.numpy_helper.from_array(value.reshape(()) if scalar else value)
+        del node.attribute[:]
+        node.attribute.append(onnx.helper.make_attribute("value", tensor))
 
 
 def _weightless_lam(scale: str, variant_name: str) -> NavLAM:

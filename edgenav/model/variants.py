@@ -27,7 +27,7 @@ from torch import Tensor
 from tqdm import tqdm
 
 from edgenav.errors import EdgeNavError
-from edgenav.model.checkpoint import load_checkpoint
+from edgenav.model.checkpoint import load_state, read_state
 from edgenav.model.lam import NavLAM, build_lam, random_observations
 from edgenav.model.policies import ExitPolicy, calibrate_static, make_policy
 from edgenav.quant import add_lora, gptq_quantize_model, quantize_model_nf4
@@ -133,18 +133,42 @@ def build_variant(
     exit_layers: Iterable[int] = (6, 12, 18),
     seed: int = 0,
 ) -> NavLAM:
-    """The variant's model: float LAM (+ checkpoint) -> quantized decoder -> adapters."""
+    """The variant's model: float LAM (+ checkpoint) -> quantized decoder -> adapters.
+
+    ``checkpoint``: safetensors of the float LAM; LoRA adapter keys in it (a trained QLoRA
+    model's adapters) are loaded after the adapters are attached.
+    """
     variant = get_variant(name)
     lam = build_lam(arch, tuple(exit_layers), seed=seed)
-    if checkpoint is not None:
-        load_checkpoint(lam, checkpoint)
+    base, adapters = _split_checkpoint(checkpoint)
+    if base is not None:
+        load_state(lam, base, checkpoint)
     if variant.weights in NEEDS_CALIBRATION and calib is None:
         calib = calibration_batches(lam, seed=seed)
     lam = WEIGHTS[variant.weights](lam, calib or [])
     if variant.adapters == "lora":
         add_lora(lam, r=LORA["r"], alpha=LORA["alpha"], targets=LORA["targets"])
+    if adapters:
+        if variant.adapters != "lora":
+            raise EdgeNavError(f"checkpoint {checkpoint} holds LoRA adapters; {name} has none")
+        load_state(lam, adapters, checkpoint, subset=is_lora_key)
     lam.variant = variant
     return lam.eval()
+
+
+def is_lora_key(key: str) -> bool:
+    return ".lora_" in key
+
+
+def _split_checkpoint(path: str | None) -> tuple[dict | None, dict]:
+    """(float LAM weights, LoRA adapter weights) of a checkpoint of the float model, saved with
+    or without peft's adapters (peft renames a wrapped base weight ``X.base_layer.weight``)."""
+    if path is None:
+        return None, {}
+    state = read_state(path)
+    adapters = {k: v for k, v in state.items() if is_lora_key(k)}
+    base = {k.replace(".base_layer.", "."): v for k, v in state.items() if not is_lora_key(k)}
+    return base, adapters
 
 
 def variant_policy(
