@@ -24,10 +24,12 @@ State is sampled when a chunk starts; a chunk is short next to a burst (see the 
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 import simpy
+from tqdm import tqdm
 
 from orin_emu.chrome_trace import write_trace
 from orin_emu.errors import EmuError
@@ -45,6 +47,7 @@ BURST_MS = 100.0  # assumption: bursty co-located work (perception/SLAM) at ~10 
 BG_DRAM_GBS_PER_CORE = 4.0  # assumption: mixed CPU work, ~1/4 of an A78AE core's stream bandwidth
 JITTER_SIGMA = 0.01  # assumption: 1% run-to-run spread of a chunk's time (lognormal)
 CFS_MIN_GRANULARITY_MS = 0.75  # Linux CFS default, scaled by 1 + log2(min(ncpu, 8))
+PROGRESS_EVERY = 4096  # steps between progress-bar updates (kept off the hot path)
 INTERPOLATE_PASTS = 4  # more distinct KV lengths than this: interpolate kernels between the ends
 
 
@@ -99,6 +102,8 @@ class SimConfig:
                 f"allowed: {', '.join(coolings)}"
             )
         self.profile.mode(self.power_mode)  # unknown power mode: EmuError naming the allowed
+        if not isinstance(self.seed, int) or not 0 <= self.seed < 2**63:
+            raise EmuError(f"--seed {self.seed}: must be an integer in 0..2**63-1")
 
 
 @dataclass(frozen=True)
@@ -451,6 +456,8 @@ class Simulator:
             if period is not None and env.now < step * period:
                 meter.set(0.0)
                 yield timeout(step * period - env.now)
+            if not step % PROGRESS_EVERY:
+                self._bar.update(min(PROGRESS_EVERY, plan.steps - step))
             start = env.now
             energy = flops = pre = dec = 0.0
             for index in plan.routes[route]:
@@ -531,6 +538,9 @@ class Simulator:
     def run(self, detailed_steps: int = 0) -> Recorder:
         """Run every step of the plan; the first ``detailed_steps`` go kernel by kernel."""
         env = self.env
+        # tqdm on stderr, silent when stderr is not a terminal (disable=None)
+        self._bar = tqdm(total=self.plan.steps, unit="step", disable=None, leave=False,
+                         file=sys.stderr, desc="emulating")  # fmt: skip
         env.process(self._background())
         if self.thermal is not None:
             self.rec.timeline.append((0.0, self.thermal.temp_c, self.clock))
@@ -539,6 +549,7 @@ class Simulator:
             self.rec.timeline.append((0.0, float("nan"), self.clock))
         done = env.process(self._inference(detailed_steps))
         env.run(until=done)
+        self._bar.close()
         self.rec.timeline.append(
             (env.now, self.thermal.temp_c if self.thermal else float("nan"), self.clock)
         )

@@ -314,6 +314,8 @@ WORKLOADS: dict[str, Callable[..., StepPlan]] = {
 
 def check_options(opts: WorkloadOptions, num_layers: int | None = None) -> None:
     """Range checks (the depth bound only once ``num_layers`` is known): one-line errors."""
+    if not isinstance(opts.seed, int) or not 0 <= opts.seed < 2**63:
+        raise EmuError(f"--seed {opts.seed}: must be an integer in 0..2**63-1")
     if not 1 <= opts.steps <= 10_000_000:
         raise EmuError(f"--steps {opts.steps}: must be in 1..10000000")
     for flag, value, hi in (

@@ -193,6 +193,8 @@ def test_single_pass_onnx(env, capsys, tmp_path):
     "extra, where",
     [
         (["--cpu-load", "-0.5"], "--cpu-load"),
+        (["--seed", "-1"], "--seed"),
+        (["--period-ms", "0"], "--period-ms"),
         (["--clock-cap", "2"], "--clock-cap"),
         (["--steps", "0"], "--steps"),
         (["--power-mode", "TURBO"], "TURBO"),
