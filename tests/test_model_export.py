@@ -9,7 +9,7 @@ import torch
 
 from edgenav.cli import main
 from edgenav.model.checkpoint import save_checkpoint
-from edgenav.model.export import export_variant
+from edgenav.model.export import build_export_model, export_variant
 from edgenav.model.lam import build_lam, random_observations
 from edgenav.model.memory import emulated_weight_bytes, expected_weight_bytes
 from edgenav.model.ort import OrtLAM
@@ -153,3 +153,30 @@ class _no_raise:
 
     def __exit__(self, *exc):
         return False
+
+
+def test_openvla_7b_weightless_qe_memory_is_params_times_bits(tmp_path):
+    """The real scale: meta-device export, NF4 + LoRA operators, weight memory identity."""
+    manifest = json.loads(export_variant("edgenav-qe", "openvla-7b", tmp_path).read_text())
+    decoder = next(s for s in manifest["segments"] if s["role"] == "decoder")
+    assert decoder["layers"] == list(range(1, 33)) and manifest["tokens"] == {
+        "vision": 256,
+        "prompt": 6,
+    }
+    assert {s["onnx"] for s in manifest["segments"] if s["role"] == "exit_head"} == {
+        "exit_head.onnx"
+    }
+    graph = onnx.load(tmp_path / "decoder.onnx")
+    assert not graph.graph.initializer or max(len(t.raw_data) for t in graph.graph.initializer) < 64
+    ops = Counter(n.op_type for n in graph.graph.node)
+    assert ops["MatMulBnb4"] == 7 and ops["MatMul"] == 2 + 4
+    assert sum(f.stat().st_size for f in tmp_path.glob("*.onnx")) < 8 * 2**20  # weightless
+
+    _, flat, _ = build_export_model("edgenav-qe", "openvla-7b")
+    expected = expected_weight_bytes(flat, "nf4", float_bytes=2)
+    measured = emulated_weight_bytes(tmp_path)
+    for role, value in expected.items():
+        assert abs(measured[role] / value - 1) < 1e-4, (role, measured[role], value)
+    layer_params = decoder["params"]
+    assert 0.53 < measured["decoder"] / (32 * layer_params) < 0.545  # ~0.5 B/param + absmax
+    assert abs(measured["vision"] / manifest["segments"][0]["params"] - 2) < 1e-4  # FP16
