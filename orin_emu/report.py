@@ -62,6 +62,7 @@ class RunResult:
     decode_tokens: int = 0  # per step
     deadline_missed: np.ndarray | None = None
     bg_on_fraction: float = 0.0
+    thermal_shutdown: bool = False
     inputs: dict = field(default_factory=dict)
 
     @property
@@ -97,6 +98,7 @@ class RunResult:
             "memory": self.memory.to_dict(),
             "steps": int(len(self.latency_s)),
             "cpu_load_measured": self.bg_on_fraction,
+            "thermal_shutdown": self.thermal_shutdown,
             "timeline": _thin(self.timeline),
             "latency_samples_ms": [round(float(x) * 1e3, 6) for x in self.latency_s],
         }
@@ -153,6 +155,13 @@ class RunResult:
         if clocks:
             rows.append(
                 ("GPU clock", f"{clocks[0]:.0f} -> {clocks[-1]:.0f} MHz (min {min(clocks):.0f})")
+            )
+        if self.thermal_shutdown:
+            rows.append(
+                (
+                    "THERMAL",
+                    "junction reached the shutdown temperature: a real module would power off",
+                )
             )
         if "deadline_miss_ratio" in s:
             rows.append(("deadline misses", f"{s['deadline_miss_ratio']:.1%}"))

@@ -317,6 +317,7 @@ class Recorder:
     timeline: list[tuple[float, float, float]] = field(default_factory=list)  # t, temp, clock
     trace: list[tuple] = field(default_factory=list)  # (tid, name, start_s, dur_s, args)
     bg_on_s: float = 0.0
+    thermal_shutdown: bool = False  # the junction reached shutdown_c (a real module powers off)
 
     def __post_init__(self) -> None:
         for name in ("latency_s", "energy_j", "flops", "prefill_s", "decode_s"):
@@ -550,6 +551,7 @@ class Simulator:
         done = env.process(self._inference(detailed_steps))
         env.run(until=done)
         self._bar.close()
+        self.rec.thermal_shutdown = bool(self.thermal is not None and self.thermal.shutdown)
         self.rec.timeline.append(
             (env.now, self.thermal.temp_c if self.thermal else float("nan"), self.clock)
         )
@@ -622,6 +624,7 @@ def emulate(
         decode_tokens=sum(chunks[i].decode_tokens for i in route0),
         deadline_missed=rec.missed if cfg.period_ms else None,
         bg_on_fraction=rec.bg_on_s / sim.env.now if sim.env.now > 0 else 0.0,
+        thermal_shutdown=rec.thermal_shutdown,
         inputs=dict(inputs or {}),
     )
     if trace_out:

@@ -207,7 +207,6 @@ def nav_step(model, opts: WorkloadOptions, token_us: float = 0.0) -> StepPlan:
                 name=f"layers {lo + 1}-{hi}" + (" + exit" if hi < model.num_layers else " + head"),
                 passes=(*first, *_layers(model, lo + 1, hi, seq, 0), head),
                 host_us=FRAME_PREPROCESS_US if i == 0 else 0.0,
-                prefill_tokens=0,
             )
         )
     return StepPlan(
@@ -272,7 +271,6 @@ def vla_actions(model, opts: WorkloadOptions, token_us: float = 0.0) -> StepPlan
         ),
         host_us=FRAME_PREPROCESS_US + token_us,
         prefill_tokens=seq,
-        decode_tokens=0,
     )
     chunks = [prefill, *_decode_chunks(model, seq, new, token_us)]
     return _single_route(chunks, "vla-actions", model, opts, {"seq": seq, "new_tokens": new})
