@@ -202,3 +202,25 @@ def test_mlc_stores_lm_head_in_the_precision(model, profile):
         sim = Simulator(model, plan, SimConfig(profile=profile, runtime=runtime, precision="w4a16"))
         weights[runtime] = sum(k.weight_bytes for k in sim.pricer.kernels(head))
     assert weights["mlc"] < 0.35 * weights["tensorrt"]
+
+
+def test_control_period_idles_and_counts_misses(model, profile):
+    plan = nav_plan(model, steps=50)
+    quiet = dict(profile=profile, thermal=False, jitter=0.0)
+    free = Simulator(model, plan, SimConfig(**quiet)).run().latency_s.copy()
+    slow = Simulator(model, plan, SimConfig(period_ms=free.max() * 2e3, **quiet))
+    rec = slow.run()
+    np.testing.assert_allclose(rec.latency_s, free, rtol=1e-12)  # idle gaps do not add latency
+    assert not rec.missed.any()
+    assert slow.env.now == pytest.approx(49 * free.max() * 2 + rec.latency_s[-1], rel=1e-9)
+    tight = Simulator(model, plan, SimConfig(period_ms=free.mean() * 0.5e3, **quiet)).run()
+    assert tight.missed.mean() > 0.9
+
+
+def test_energy_follows_depth(model, profile):
+    plan = nav_plan(model, steps=400)
+    rec = Simulator(model, plan, SimConfig(profile=profile, thermal=False, jitter=0.0)).run()
+    by_route = [rec.energy_j[plan.step_routes == r].mean() for r in range(4)]
+    assert by_route == sorted(by_route) and by_route[0] > 0
+    mean_w = rec.energy_j.sum() / rec.latency_s.sum()
+    assert profile.power.static_w < mean_w < 3 * profile.mode().power_budget_w

@@ -53,3 +53,20 @@ def test_unknown_option(orin_emulate):
     )
     result = pytester.runpytest("-p", "no:cacheprovider")
     result.assert_outcomes(passed=2)
+
+
+def test_budget_on_a_shipped_manifest(pytester, monkeypatch, tmp_path):
+    """A real segment folder (the decode-calibration graphs orin_emu ships) by path."""
+    import orin_emu
+
+    monkeypatch.setenv("ORIN_EMU_CACHE", str(tmp_path / "cache"))
+    folder = Path(orin_emu.__file__).parent / "data" / "decode_graphs" / "llama-3.2-1b"
+    pytester.makepyfile(f"""
+import pytest
+
+@pytest.mark.orin_budget({str(folder)!r}, p95_ms=1000, workload="llm-decode", runtime="mlc",
+                         precision="w4a16", steps=1, new_tokens=4, thermal=False)
+def test_decode_fits():
+    pass
+""")
+    pytester.runpytest("-p", "no:cacheprovider").assert_outcomes(passed=1)
