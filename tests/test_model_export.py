@@ -129,6 +129,10 @@ def test_cli_export_merged_qlora_with_trained_adapters(tmp_path, capsys):
         (["--variant", "fp16", "--scale", "70b"], "invalid choice: '70b'"),
         (["--variant", "fp16", "--checkpoint", "CKPT"], "the config needs [384, 128]"),
         (["--variant", "fp16", "--scale", "openvla-7b", "--checkpoint", "CKPT"], "weighted scale"),
+        (
+            ["--variant", "gptq-4bit", "--scale", "openvla-7b", "--calib-episodes", "x.json.gz"],
+            "needs --scale nano",
+        ),  # fmt: skip
     ],
 )
 def test_cli_bad_input_exit_2(tmp_path, capsys, argv, message):

@@ -32,7 +32,14 @@ from edgenav.errors import EdgeNavError
 from edgenav.export import ExportContext, Segment, export_segments
 from edgenav.export.segments import _atomic_write
 from edgenav.model.lam import HISTORY, NavLAM, build_lam
-from edgenav.model.variants import DECODER_LINEARS, LORA, WEIGHTS, build_variant, get_variant
+from edgenav.model.variants import (
+    DECODER_LINEARS,
+    LORA,
+    WEIGHTS,
+    Batches,
+    build_variant,
+    get_variant,
+)
 from edgenav.quant import add_lora, dequantized_copy, merge_lora, quantized_weights
 from edgenav.quant.onnx_ops import quantize_onnx_linears
 
@@ -142,7 +149,11 @@ def _weightless_lam(scale: str, variant_name: str) -> NavLAM:
 
 
 def build_export_model(
-    variant: str, scale: str, checkpoint: str | None = None, merge: bool = False
+    variant: str,
+    scale: str,
+    checkpoint: str | None = None,
+    merge: bool = False,
+    calib: Batches | None = None,
 ) -> tuple[NavLAM, NavLAM, dict | None]:
     """(torch model as it runs, float view to trace, quantized weights or None when weightless)."""
     if scale not in SCALES:
@@ -156,7 +167,7 @@ def build_export_model(
         if merge:
             merge_lora(lam)
         return lam, lam, None
-    lam = build_variant(variant, scale, checkpoint)
+    lam = build_variant(variant, scale, checkpoint, calib=calib)
     if merge:
         merge_lora(lam)
     return lam, dequantized_copy(lam), quantized_weights(lam)
@@ -170,14 +181,16 @@ def export_variant(
     merge: bool = False,
     checkpoint: str | None = None,
     lam: NavLAM | None = None,
+    calib: Batches | None = None,
 ) -> Path:
     """Write DIR/<segment>.onnx + DIR/manifest.json; returns the manifest path.
 
-    ``lam`` exports an already-built (e.g. trained) weighted model of that variant instead.
+    ``lam`` exports an already-built (e.g. trained) weighted model of that variant instead;
+    ``calib`` feeds GPTQ/INT8 calibration (default: random env-shaped observations).
     """
     spec = get_variant(variant)
     if lam is None:
-        lam, flat, qweights = build_export_model(variant, scale, checkpoint, merge)
+        lam, flat, qweights = build_export_model(variant, scale, checkpoint, merge, calib)
     else:
         flat, qweights = dequantized_copy(lam), quantized_weights(lam)
     weightless = qweights is None

@@ -18,7 +18,6 @@ values held in float32 (CPU kernels are float32), so torch and onnxruntime agree
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
@@ -71,11 +70,17 @@ def get_variant(name: str) -> Variant:
 Batches = list[tuple[Tensor, Tensor]]
 
 
-def calibration_batches(lam: NavLAM, n: int = 32, batch: int = 8, seed: int = 0) -> Batches:
-    """(pixels, prompt ids) batches of env-shaped observations (Habitat keys, 160x120)."""
+def calibration_batches(
+    lam: NavLAM, n: int = 32, batch: int = 8, seed: int = 0, observations: dict | None = None
+) -> Batches:
+    """(pixels, prompt ids) batches: ``observations`` (e.g. ``agent.expert_observations`` from
+    the env) or, without them, random env-shaped ones (Habitat keys and dtypes, 160x120)."""
+    if observations is None:
+        observations = random_observations(lam.config, n, seed=seed)
+    total = len(observations["rgb"])
     return [
-        lam.prepare(random_observations(lam.config, batch, seed=seed + i))
-        for i in range(math.ceil(n / batch))
+        lam.prepare({k: v[i : i + batch] for k, v in observations.items()})
+        for i in range(0, total, batch)
     ]
 
 
