@@ -1,4 +1,6 @@
-"""The ``edgenav`` command line: one subcommand per module, found through a registry.
+"""EdgeNav-QE: emulate LAM variants on Jetson Orin, export them, and run ObjectNav.
+
+One subcommand per module, found through a registry.
 
 Each command module in ``edgenav.commands`` exposes ``register(subparsers)``, which adds its
 parser and sets ``func``. Bad input (``EdgeNavError`` / ``EmuError``, or an argparse error) is
@@ -11,9 +13,8 @@ import argparse
 import importlib
 import sys
 
-from orin_emu.errors import EmuError
-
 from edgenav.errors import EdgeNavError
+from orin_emu.errors import EmuError
 
 # Subcommand name -> module in edgenav.commands. Modules are imported lazily so that
 # `edgenav env ...` does not pay for importing torch and onnx.

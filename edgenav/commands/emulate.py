@@ -117,8 +117,11 @@ def export_arch(arch: str, args: argparse.Namespace) -> Path:
 def load_model(args: argparse.Namespace):
     from orin_emu.segments import SegmentedModel
 
-    if args.onnx:
-        return SegmentedModel.from_onnx(args.onnx)
+    if args.onnx:  # a single graph, or an export's segment folder / manifest.json
+        path = Path(args.onnx)
+        if path.is_dir() or path.name == "manifest.json":
+            return SegmentedModel.load(path)
+        return SegmentedModel.from_onnx(path)
     return SegmentedModel.load(export_arch(args.arch, args))
 
 
@@ -210,7 +213,9 @@ def _main(args: argparse.Namespace) -> int:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--arch", help="built-in architecture name or a config.json path")
-    src.add_argument("--onnx", help="any ONNX graph (emulated as one segment)")
+    src.add_argument(
+        "--onnx", help="any ONNX graph (one segment), or an `edgenav export` folder/manifest.json"
+    )
     p.add_argument(
         "--precision",
         choices=PRECISIONS,
