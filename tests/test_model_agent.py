@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-import torch
+from test_model_common import one_thread  # noqa: F401  (autouse fixture)
 
 from edgenav.env.agents import Agent, run_episode
 from edgenav.env.episodes import EpisodeDataset, generate_dataset
@@ -13,14 +13,6 @@ from edgenav.model.lam import HISTORY, build_lam
 from edgenav.model.policies import make_policy
 from edgenav.model.variants import build_variant, calibration_batches
 from orin_emu.workload import read_depth_trace
-
-
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="module")

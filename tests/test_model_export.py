@@ -6,6 +6,7 @@ from collections import Counter
 import onnx
 import pytest
 import torch
+from test_model_common import one_thread, perturb_lora  # noqa: F401  (autouse fixture)
 
 from edgenav.cli import main
 from edgenav.model.checkpoint import save_checkpoint
@@ -14,17 +15,9 @@ from edgenav.model.lam import build_lam, random_observations
 from edgenav.model.memory import emulated_weight_bytes, expected_weight_bytes
 from edgenav.model.ort import OrtLAM
 from edgenav.model.variants import build_variant, calibration_batches
-from edgenav.quant import add_lora, dequantized_copy, lora_layers, merge_lora
+from edgenav.quant import add_lora, dequantized_copy, merge_lora
 
 N_OBS = 32  # fixed batch: >= 99% agreement means every one of them
-
-
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def ops_of(path) -> Counter:
@@ -65,9 +58,7 @@ CASES = {  # fp16's graphs are these minus the rewrite: covered by every case be
 def test_nano_export_matches_torch_in_onnxruntime(tmp_path, variant):
     rel_tol, op = CASES[variant]
     lam = build_variant(variant, calib=calibration_batches(build_lam("nano"), n=4, batch=4))
-    g = torch.Generator().manual_seed(4)
-    for _, layer in lora_layers(lam):  # trained-like adapters, so the LoRA path counts
-        torch.nn.init.normal_(layer.lora_B["default"].weight, std=0.02, generator=g)
+    perturb_lora(lam, seed=4)  # trained-like adapters, so the LoRA path counts
     manifest_path = export_variant(variant, "nano", tmp_path, lam=lam)
     manifest = json.loads(manifest_path.read_text())
 
@@ -101,9 +92,7 @@ def test_cli_export_merged_qlora_with_trained_adapters(tmp_path, capsys):
     """A float checkpoint with LoRA adapters (as training writes it), merged at export."""
     trained = build_lam("nano", seed=5)
     add_lora(trained, r=64, alpha=16, targets=("q_proj", "v_proj"))
-    g = torch.Generator().manual_seed(6)
-    for _, layer in lora_layers(trained):
-        torch.nn.init.normal_(layer.lora_B["default"].weight, std=0.02, generator=g)
+    perturb_lora(trained, seed=6)
     ckpt = save_checkpoint(trained, tmp_path / "lam.safetensors")
     out = tmp_path / "export"
     argv = ["export", "--variant", "static-qlora", "--scale", "nano", "--out", str(out),

@@ -7,20 +7,12 @@ import time
 import numpy as np
 import pytest
 import torch
+from test_model_common import one_thread  # noqa: F401  (autouse fixture)
 
 from edgenav.errors import EdgeNavError
 from edgenav.model.exits import entropy
 from edgenav.model.lam import HISTORY, build_lam, prompt_ids, random_observations
 from edgenav.model.policies import make_policy, run_offline
-
-
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """One intra-op thread: two xdist workers on two loaded cores would oversubscribe."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="module")

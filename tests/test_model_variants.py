@@ -6,6 +6,7 @@ import bitsandbytes as bnb
 import pytest
 import torch
 from safetensors.torch import save_file
+from test_model_common import one_thread  # noqa: F401  (autouse fixture)
 
 from edgenav.errors import EdgeNavError
 from edgenav.model.checkpoint import load_checkpoint, save_checkpoint
@@ -15,14 +16,6 @@ from edgenav.model.variants import VARIANTS, build_variant, calibration_batches,
 from edgenav.quant import lora_layers
 
 NAMES = ["fp16", "deer-vla", "int8-ptq", "gptq-4bit", "static-qlora", "edgenav-qe", "only-dee"]
-
-
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="module")
