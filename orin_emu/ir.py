@@ -1,4 +1,4 @@
-"""The emulator's intermediate representation: ONNX nodes as costed ops, and the kernels they fuse into.
+"""The emulator's IR: ONNX nodes as costed ops, and the kernels they fuse into.
 
 Data flow: ONNX graph -> ``list[OpNode]`` (one per graph node, with exact FLOPs and bytes per
 tensor) -> runtime lowering/fusion -> ``list[Kernel]`` (what the GPU actually launches) -> priced
@@ -46,7 +46,8 @@ class OpNode:
     name: str
     op_type: str
     domain: str
-    kind: str  # gemm | attention | softmax | norm | elementwise | gather | conv | quant | dequant | reduce | view | ...
+    # gemm | attention | softmax | norm | elementwise | gather | conv | (de)quant | reduce | view
+    kind: str
     flops: float  # a multiply-add counts 2
     inputs: tuple[TensorUse, ...]
     outputs: tuple[TensorUse, ...]

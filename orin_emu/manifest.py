@@ -1,4 +1,4 @@
-"""The contract between a model exporter and the emulator: a folder of segment graphs + manifest.json.
+"""The exporter-emulator contract: a folder of segment graphs plus manifest.json.
 
 ``orin_emu`` never imports ``edgenav``; it reads what any exporter writes in this layout::
 
@@ -20,7 +20,8 @@ manifest.json (format "orin-emu-segments/1")::
         {"name": "embed", "role": "embed", "onnx": "embed.onnx", "params": 0},
         {"name": "decoder", "role": "decoder", "onnx": "decoder.onnx",
          "layers": [1, 2, ..., 32], "params": 0},     # one layer template run once per layer
-        {"name": "exit_6", "role": "exit_head", "onnx": "exit_head.onnx", "after_layer": 6, "params": 0},
+        {"name": "exit_6", "role": "exit_head", "onnx": "exit_head.onnx", "after_layer": 6,
+         "params": 0},
         {"name": "final", "role": "final_head", "onnx": "final_head.onnx", "params": 0},
         {"name": "lm_head", "role": "lm_head", "onnx": "lm_head.onnx", "params": 0}
       ]

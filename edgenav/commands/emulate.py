@@ -152,6 +152,7 @@ def inputs_echo(args: argparse.Namespace, model, mode: str) -> dict:
         "power_mode": mode,
         "thermal": not args.no_thermal,
         "model": model.manifest.get("model", "?"),
+        "precision": args.precision or model.manifest.get("precision"),  # what was priced
     }
     return {k: list(v) if isinstance(v, tuple) else v for k, v in echo.items()}
 
