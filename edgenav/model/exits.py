@@ -28,7 +28,8 @@ class ActionHead(nn.Module):
     """norm -> Linear(d, 256) -> SiLU -> Linear(256, 4): the paper's 2-layer exit MLP.
 
     Each exit head owns an RMSNorm because mid-network hidden states are un-normalised; the
-    final head is the same MLP behind the backbone's own final norm (passed in as ``norm``).
+    final head is the same MLP behind the backbone's own final norm (``NavLAM`` applies that
+    norm itself and gives the final head ``nn.Identity``, so no weight is registered twice).
     """
 
     def __init__(self, dim: int, norm: nn.Module, hidden: int = HEAD_HIDDEN):

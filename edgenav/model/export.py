@@ -14,7 +14,11 @@ stands for layers 1..32 and one exit-head template for every exit (LoRA/quantize
 identical in structure, so template + layer list is exact for the emulator).
 
 The 32k-vocabulary lm_head that ARCH's exporter always emits is dropped from the export: the
-navigation LAM has none (see ``edgenav.model.lam``).
+navigation LAM has none (see ``edgenav.model.lam``). manifest.json adds, beyond the orin_emu
+format: a ``precision`` per segment (only decoder layers are quantized; vision, embed and heads
+are FP16), ``order`` (segment names of one full-depth step, exit heads where they sit) and
+``lam`` (weights, adapters, exit policy, LoRA settings, inputs, total parameter count).
+Nano graphs compute in float32 (onnxruntime's CPU kernels) on FP16-rounded float weights.
 """
 
 from __future__ import annotations
