@@ -20,6 +20,12 @@ from edgenav.quant import add_lora, dequantized_copy, merge_lora
 N_OBS = 32  # fixed batch: >= 99% agreement means every one of them
 
 
+@pytest.fixture(autouse=True)
+def private_emu_cache(tmp_path, monkeypatch):
+    """orin_emu caches traces on disk: keep the tests' out of the user's ~/.cache."""
+    monkeypatch.setenv("ORIN_EMU_CACHE", str(tmp_path / "orin-emu-cache"))
+
+
 def ops_of(path) -> Counter:
     return Counter(n.op_type for n in onnx.load(path).graph.node)
 
