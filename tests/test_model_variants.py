@@ -10,6 +10,7 @@ from test_model_common import one_thread  # noqa: F401  (autouse fixture)
 
 from edgenav.errors import EdgeNavError
 from edgenav.model.checkpoint import load_checkpoint, save_checkpoint
+from edgenav.model.exits import exit_weights, multi_exit_loss
 from edgenav.model.lam import build_lam, random_observations
 from edgenav.model.policies import EntropyExit, ExitPolicy, StaticExit
 from edgenav.model.variants import VARIANTS, build_variant, calibration_batches, variant_policy
@@ -47,7 +48,8 @@ def test_qlora_variant_is_nf4_with_paper_lora(calib):
     assert len(lora) == 64 and {n.rsplit(".", 1)[-1] for n, _ in lora} == {"q_proj", "v_proj"}
     assert lora[0][1].r["default"] == 64 and lora[0][1].scaling["default"] == 16 / 64
     trainable = {n for n, p in lam.named_parameters() if p.requires_grad}
-    assert trainable and all("lora_" in n or not n.startswith("backbone.layers") for n in trainable)
+    assert all("lora_" in n or n.startswith(("exits.", "final_head.")) for n in trainable)
+    assert any("lora_A" in n for n in trainable) and "final_head.fc2.weight" in trainable
     assert type(lam.vision[0].blocks[0].attn.qkv) is torch.nn.Linear  # vision stays float
     out = lam.act(lam.prepare(random_observations(lam.config, 4)), variant_policy(lam))
     assert (out.exit_layer == 32).all()
@@ -105,3 +107,33 @@ def test_checkpoint_round_trip_and_mismatch(tmp_path):
         load_checkpoint(b, tmp_path / "junk.safetensors")
     with pytest.raises(EdgeNavError, match="does not exist"):
         build_variant("fp16", checkpoint=str(tmp_path / "missing.safetensors"))
+
+
+def test_qlora_training_steps_move_adapters_and_heads_only(calib):
+    """L_final + sum alpha_k L_exit,k through frozen NF4: LoRA and heads learn, the rest stays."""
+    lam = build_variant("edgenav-qe").train()
+    q = lam.backbone.layers[2].self_attn.q_proj
+    before = {
+        "nf4": q.base_layer.weight.data.clone(),
+        "vision": lam.vision[0].blocks[0].mlp.fc1.weight.detach().clone(),
+        "lora_B": q.lora_B["default"].weight.detach().clone(),
+        "exit": lam.exits[0].fc1.weight.detach().clone(),
+    }
+    trainable = [p for p in lam.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(trainable, lr=3e-3)
+    pixels, ids = calib[0]
+    targets = torch.tensor([1, 1, 2, 3, 1, 0, 2, 1])
+    alphas = exit_weights(lam.exit_layers, lam.num_layers)
+    losses = []
+    for _ in range(6):
+        logits = lam(pixels, ids)
+        loss = multi_exit_loss(logits[:, -1], logits[:, :-1].unbind(1), targets, alphas)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss))
+    assert losses[-1] < 0.9 * losses[0]
+    assert torch.equal(q.base_layer.weight.data, before["nf4"])  # frozen 4-bit codes
+    assert torch.equal(lam.vision[0].blocks[0].mlp.fc1.weight, before["vision"])
+    assert not torch.equal(q.lora_B["default"].weight, before["lora_B"])
+    assert not torch.equal(lam.exits[0].fc1.weight, before["exit"])

@@ -157,8 +157,19 @@ def build_variant(
         if variant.adapters != "lora":
             raise EdgeNavError(f"checkpoint {checkpoint} holds LoRA adapters; {name} has none")
         load_state(lam, adapters, checkpoint, subset=is_lora_key)
+    _set_trainable(lam, variant.adapters)
     lam.variant = variant
     return lam.eval()
+
+
+def _set_trainable(lam: NavLAM, adapters: str) -> None:
+    """full: every float weight; lora: adapters + action heads (peft froze everything else);
+    none: action heads only. The heads are new for navigation, so they always train."""
+    if adapters != "full":
+        for name, p in lam.named_parameters():
+            p.requires_grad_(adapters == "lora" and is_lora_key(name))
+    for head in (*lam.exits, lam.final_head):
+        head.requires_grad_(True)
 
 
 def is_lora_key(key: str) -> bool:
