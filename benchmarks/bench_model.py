@@ -7,7 +7,9 @@
    every head). LoRA adapters get random B (std 0.02) so the adapter path is exercised.
 3. 7b: every variant exported weightless at openvla-7b; emulated weight memory (orin_emu) vs
    parameter count x stored bits, per role.
-Run: .venv/bin/python benchmarks/bench_model.py   (BENCH_PARTS=exit,nano,7b; BENCH_OBS=100)
+4. gptq: nano LAM output error of GPTQ vs round-to-nearest (4-bit, group 128) against the FP16
+   model, calibrated and evaluated on frames along expert paths in generated ObjectNav scenes.
+Run: .venv/bin/python benchmarks/bench_model.py   (BENCH_PARTS=exit,nano,7b,gptq; BENCH_OBS=100)
 """
 
 import math
@@ -19,7 +21,7 @@ from pathlib import Path
 
 import torch
 
-PARTS = os.environ.get("BENCH_PARTS", "exit,nano,7b").split(",")
+PARTS = os.environ.get("BENCH_PARTS", "exit,nano,7b,gptq").split(",")
 N_OBS = int(os.environ.get("BENCH_OBS", "100"))
 
 
@@ -101,6 +103,32 @@ def bench_7b(root: Path) -> None:
               f"{em / ex:>9.5f}{measured['decoder'] / dec_params:>17.4f}")  # fmt: skip
 
 
+def bench_gptq(root: Path) -> None:
+    from edgenav.env.episodes import EpisodeDataset, generate_dataset
+    from edgenav.env.gym_env import ObjectNavEnv
+    from edgenav.model.agent import expert_observations
+    from edgenav.model.variants import DECODER_LINEARS, build_variant, calibration_batches
+    from edgenav.quant import gptq_quantize_model
+
+    splits = {"val": 1, "test": 1}
+    paths = generate_dataset(root / "objectnav", ("apartment", "house"), splits, 6)
+    frames = {s: expert_observations(ObjectNavEnv(EpisodeDataset(p)), 64, seed=1)[0]
+              for s, p in paths.items()}  # fmt: skip
+    ref = build_variant("fp16")
+    calib = calibration_batches(ref, observations=frames["val"])
+    test = calibration_batches(ref, observations=frames["test"], batch=64)[0]
+    rtn = gptq_quantize_model(build_variant("fp16"), [], targets=DECODER_LINEARS, method="rtn")
+    gptq = build_variant("gptq-4bit", calib=calib)
+    with torch.no_grad():
+        want = ref(*test)
+        errs = {n: float((m(*test) - want).norm() / want.norm()) for n, m in
+                (("rtn", rtn), ("gptq", gptq))}  # fmt: skip
+    print(
+        f"\nnano 4-bit g128, relative logit error vs FP16 on 64 expert-path test frames: "
+        f"RTN {errs['rtn']:.4f}, GPTQ {errs['gptq']:.4f} (calibrated on 64 val frames)"
+    )
+
+
 def main() -> None:
     torch.set_num_threads(1)
     with tempfile.TemporaryDirectory() as tmp:
@@ -111,6 +139,8 @@ def main() -> None:
             bench_nano(Path(tmp))
         if "7b" in PARTS:
             bench_7b(Path(tmp))
+        if "gptq" in PARTS:
+            bench_gptq(Path(tmp))
 
 
 if __name__ == "__main__":
