@@ -9,7 +9,9 @@
    parameter count x stored bits, per role.
 4. gptq: nano LAM output error of GPTQ vs round-to-nearest (4-bit, group 128) against the FP16
    model, calibrated and evaluated on frames along expert paths in generated ObjectNav scenes.
-Run: .venv/bin/python benchmarks/bench_model.py   (BENCH_PARTS=exit,nano,7b,gptq; BENCH_OBS=100)
+5. train: a briefly imitation-trained nano LAM (expert actions, L_final + sum alpha_k L_exit,k)
+   and what its exits then do: accuracy per head and the dee exit mixture at tau = 0.75.
+Run: .venv/bin/python benchmarks/bench_model.py   (BENCH_PARTS=exit,nano,7b,gptq,train)
 """
 
 import math
@@ -21,7 +23,8 @@ from pathlib import Path
 
 import torch
 
-PARTS = os.environ.get("BENCH_PARTS", "exit,nano,7b,gptq").split(",")
+PARTS = os.environ.get("BENCH_PARTS", "exit,nano,7b,gptq,train").split(",")
+TRAIN_STEPS = int(os.environ.get("BENCH_TRAIN_STEPS", "120"))
 N_OBS = int(os.environ.get("BENCH_OBS", "100"))
 
 
@@ -129,6 +132,50 @@ def bench_gptq(root: Path) -> None:
     )
 
 
+def bench_train(root: Path) -> None:
+    from edgenav.env.episodes import EpisodeDataset, generate_dataset
+    from edgenav.env.gym_env import ObjectNavEnv
+    from edgenav.model.agent import expert_observations
+    from edgenav.model.exits import exit_weights, multi_exit_loss
+    from edgenav.model.policies import make_policy
+    from edgenav.model.variants import build_variant, calibration_batches
+
+    paths = generate_dataset(
+        root / "objnav-train", ("apartment", "house"), {"train": 2, "val": 1}, 12
+    )
+    data = {s: expert_observations(ObjectNavEnv(EpisodeDataset(paths[s])), n, seed=2)
+            for s, n in (("train", 1024), ("val", 256))}  # fmt: skip
+    lam = build_variant("only-dee").train()
+    train = calibration_batches(lam, observations=data["train"][0], batch=16)
+    labels = torch.from_numpy(data["train"][1]).split(16)
+    alphas = exit_weights(lam.exit_layers, lam.num_layers)
+    opt = torch.optim.AdamW([p for p in lam.parameters() if p.requires_grad], lr=1e-3)
+    t0 = time.perf_counter()
+    for step in range(TRAIN_STEPS):
+        (pixels, ids), y = train[step % len(train)], labels[step % len(train)]
+        logits = lam(pixels, ids)
+        loss = multi_exit_loss(logits[:, -1], logits[:, :-1].unbind(1), y, alphas)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    lam.eval()
+    val = calibration_batches(lam, observations=data["val"][0], batch=256)[0]
+    y = torch.from_numpy(data["val"][1])
+    with torch.no_grad():
+        acc = (lam(*val).argmax(-1) == y[:, None]).float().mean(0).tolist()
+    step = lam.act(val, make_policy("dee", tau=0.75))
+    mix = {layer: float((step.exit_layer == layer).float().mean()) for layer in (6, 12, 18, 32)}
+    print(
+        f"\nnano imitation: {TRAIN_STEPS} steps x 16 frames in {time.perf_counter() - t0:.0f} s, "
+        f"final loss {loss.item():.3f}; val accuracy per head (6/12/18/final) "
+        f"{' / '.join(f'{a:.2f}' for a in acc)}; expert majority {y.bincount().max() / len(y):.2f}"
+    )
+    print(
+        f"dee tau=0.75 on val: exit mixture {mix}, mean depth {step.exit_layer.float().mean():.1f}"
+        f", accuracy {float((step.action == y).float().mean()):.2f}"
+    )
+
+
 def main() -> None:
     torch.set_num_threads(1)
     with tempfile.TemporaryDirectory() as tmp:
@@ -141,6 +188,8 @@ def main() -> None:
             bench_7b(Path(tmp))
         if "gptq" in PARTS:
             bench_gptq(Path(tmp))
+        if "train" in PARTS:
+            bench_train(Path(tmp))
 
 
 if __name__ == "__main__":
