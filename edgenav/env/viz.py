@@ -12,16 +12,14 @@ import os
 import tempfile
 from pathlib import Path
 
-import matplotlib
+import imageio.v2 as imageio
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.patches import Rectangle
 
-matplotlib.use("Agg")
-import imageio.v2 as imageio  # noqa: E402
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.patches import Rectangle  # noqa: E402
-
-from edgenav.env.scene import Scene  # noqa: E402
-from edgenav.errors import EdgeNavError  # noqa: E402
+from edgenav.env.scene import Scene
+from edgenav.errors import EdgeNavError
 
 MAP_PX = 480  # height of the map panel in video frames and PNGs
 ROOM_COLOURS = {
@@ -44,7 +42,10 @@ class MapCanvas:
         x0, z0 = scene.origin_xz
         self.extent = (x0, x0 + cols * scene.cell_m, z0, z0 + rows * scene.cell_m)
         dpi = 100
-        fig = plt.figure(figsize=(height_px * cols / rows / dpi, height_px / dpi), dpi=dpi)
+        # An explicit Agg canvas: drawing never touches pyplot's global backend (notebooks keep
+        # their inline plots).
+        fig = Figure(figsize=(height_px * cols / rows / dpi, height_px / dpi), dpi=dpi)
+        FigureCanvasAgg(fig)
         ax = fig.add_axes((0, 0, 1, 1))
         ax.set_axis_off()
         _draw_scene(ax, scene, self.extent, goal_ids)
@@ -55,7 +56,6 @@ class MapCanvas:
         ax.set_ylim(self.extent[3], self.extent[2])  # z grows downwards, as the grid rows
         fig.canvas.draw()
         self.image = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
-        plt.close(fig)
         self.metres_per_px = (self.extent[3] - self.extent[2]) / self.image.shape[0]
 
     def to_px(self, xz: np.ndarray) -> np.ndarray:
