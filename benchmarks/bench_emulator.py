@@ -38,7 +38,7 @@ def build_from_scratch(tmp: Path):
     from orin_emu.workload import WorkloadOptions, build_plan
 
     t0 = time.perf_counter()
-    manifest = export_arch("openvla-7b", argparse.Namespace(exit_layers=EXITS, depth_trace=None))
+    manifest = export_arch("openvla-7b", EXITS)
     t1 = time.perf_counter()
     model = SegmentedModel.load(manifest)
     plan = build_plan("nav-step", model, WorkloadOptions(steps=1, exit_layers=EXITS,

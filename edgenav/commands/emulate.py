@@ -12,6 +12,7 @@ import argparse
 import hashlib
 import json
 import os
+from collections.abc import Sequence
 from pathlib import Path
 
 from edgenav.errors import EdgeNavError
@@ -74,29 +75,37 @@ def _action_heads(exit_layers: tuple[int, ...]):
     return segments
 
 
-def _exit_layers(args: argparse.Namespace, cfg) -> tuple[int, ...]:
+def _check_exits(exit_layers: Sequence[int], cfg) -> tuple[int, ...]:
+    depth = (getattr(cfg, "text", None) or cfg).num_hidden_layers
+    exits = tuple(sorted({int(v) for v in exit_layers}))
+    if exits and not (1 <= exits[0] and exits[-1] < depth):
+        raise EdgeNavError(
+            f"--exit-layers {list(exits)}: exit layers must be inside {cfg.name}'s depth "
+            f"(1..{depth - 1})"
+        )
+    return exits
+
+
+def _exit_layers(args: argparse.Namespace) -> tuple[int, ...]:
     """Exit heads to export: --exit-layers, else the exits a --depth-trace visits."""
+    from edgenav.arch.config import load_arch
     from orin_emu.workload import read_depth_trace
 
-    depth = (getattr(cfg, "text", None) or cfg).num_hidden_layers
     if args.exit_layers or not args.depth_trace:
-        exits = tuple(args.exit_layers or ())
-        if exits and not 1 <= max(exits) < depth:
-            raise EdgeNavError(
-                f"--exit-layers {list(exits)}: exit layer {max(exits)} is not "
-                f"inside {cfg.name}'s depth (exits must be in 1..{depth - 1})"
-            )
-        return exits
+        return tuple(args.exit_layers or ())
+    cfg = load_arch(args.arch)
+    depth = (getattr(cfg, "text", None) or cfg).num_hidden_layers
     return tuple(sorted({int(v) for v in read_depth_trace(args.depth_trace, depth)} - {depth}))
 
 
-def export_arch(arch: str, args: argparse.Namespace) -> Path:
-    """Weightless segment export of ``arch`` with action heads, cached by content."""
+def export_arch(arch: str, exit_layers: Sequence[int] = ()) -> Path:
+    """Weightless segment export of ``arch`` with action heads after ``exit_layers``, cached
+    by content (the CLI's ``--arch`` path; also the way in from notebooks and benchmarks)."""
     from edgenav.arch.config import load_arch, to_dict
     from edgenav.export import export_segments
 
     cfg = load_arch(arch)
-    exits = _exit_layers(args, cfg)
+    exits = _check_exits(exit_layers, cfg)
     key = json.dumps(
         {"arch": to_dict(cfg), "exits": list(exits), "heads": "action/1"},
         sort_keys=True,
@@ -122,7 +131,7 @@ def load_model(args: argparse.Namespace):
         if path.is_dir() or path.name == "manifest.json":
             return SegmentedModel.load(path)
         return SegmentedModel.from_onnx(path)
-    return SegmentedModel.load(export_arch(args.arch, args))
+    return SegmentedModel.load(export_arch(args.arch, _exit_layers(args)))
 
 
 def inputs_echo(args: argparse.Namespace, model, mode: str) -> dict:
