@@ -8,9 +8,15 @@ Power model (parameters in the profile's [power] table, fitted ones in gpu_effic
 with v = V/Vmax linear in f from v_min_frac at the lowest clock to 1 at the top (assumption:
 DVFS voltage tables are not published; dynamic energy per operation ~ C V^2).
 
-Thermal model: C dT/dt = P - (T - ambient) / R, integrated exactly over each interval of
-constant power; every dvfs_interval_ms the governor steps the GPU clock one ladder step down
-above trip_c and one step up below release_c (hysteresis), never above the clock cap.
+Thermal model: two nodes in series, a fast die (junction) on a slow heatsink/module,
+  C_die dTj/dt = P - (Tj - Th) / R_jh
+  C_hs  dTh/dt = (Tj - Th) / R_jh - (Th - ambient) / R_ha,    R_jh + R_ha = R (fitted, by cooling)
+integrated exactly over each interval of constant power (Sylvester's formula for the 2x2
+matrix exponential). The die node is what lets throttling settle: a clock step changes Tj by
+about dP * R_jh within a second, while the heatsink drifts over minutes.
+Governor (Linux thermal step_wise): every dvfs_interval_ms, above trip_c with Tj not falling
+since the last poll -> one ladder step down; below release_c -> one step up (never above the
+clock cap); otherwise hold.
 """
 
 from __future__ import annotations
@@ -83,8 +89,52 @@ def module_power_w(profile: Profile, mode: PowerMode, clock_mhz: float, act: Act
     )
 
 
+@dataclass(frozen=True)
+class TwoNodeRC:
+    """Exact propagator of the die/heatsink network: deviations from steady state decay as
+    exp(A h) = e^(l1 h) M1 + e^(l2 h) M2 (A's eigenvalues l1, l2 are real, negative, distinct)."""
+
+    r_total: float  # junction to ambient
+    r_ha: float  # heatsink to ambient
+    rates: tuple[float, float]  # l1 (fast), l2 (slow), 1/s
+    m1: tuple[float, float, float, float]  # row-major 2x2
+    m2: tuple[float, float, float, float]
+
+    @classmethod
+    def build(cls, c_die: float, c_hs: float, r_jh: float, r_total: float) -> TwoNodeRC:
+        r_ha = r_total - r_jh
+        a, c, d = 1 / (c_die * r_jh), 1 / (c_hs * r_jh), 1 / (c_hs * r_ha)
+        mat = (-a, a, c, -(c + d))
+        tr, det = -(a + c + d), a * d
+        fast = (tr - math.sqrt(tr * tr - 4 * det)) / 2  # disc = (a-d)^2 + c^2 + 2c(a+d) > 0
+        slow = det / fast  # l1 * l2 = det, without cancellation
+        eye = (1.0, 0.0, 0.0, 1.0)
+
+        def proj(lam: float, other: float) -> tuple[float, float, float, float]:
+            return tuple((m - other * i) / (lam - other) for m, i in zip(mat, eye, strict=True))
+
+        return cls(r_total, r_ha, (fast, slow), proj(fast, slow), proj(slow, fast))
+
+    @property
+    def time_constants_s(self) -> tuple[float, float]:
+        return -1 / self.rates[0], -1 / self.rates[1]
+
+    def advance(self, rj: float, rh: float, h: float, power_w: float) -> tuple[float, float]:
+        """Rises above ambient (junction, heatsink) after h seconds at constant power."""
+        dj, dh = rj - power_w * self.r_total, rh - power_w * self.r_ha
+        e1, e2 = math.exp(self.rates[0] * h), math.exp(self.rates[1] * h)
+        (a1, b1, c1, d1), (a2, b2, c2, d2) = self.m1, self.m2
+        return (
+            power_w * self.r_total + (e1 * a1 + e2 * a2) * dj + (e1 * b1 + e2 * b2) * dh,
+            power_w * self.r_ha + (e1 * c1 + e2 * c2) * dj + (e1 * d1 + e2 * d2) * dh,
+        )
+
+
 class ThermalModel:
-    """Junction temperature and the GPU clock the DVFS governor allows; cheap and deterministic."""
+    """Junction and heatsink temperatures and the GPU clock the DVFS governor allows.
+
+    Cheap and deterministic: called every governor interval of the emulation.
+    """
 
     def __init__(
         self,
@@ -114,13 +164,15 @@ class ThermalModel:
         cap_mhz = clock_cap * mode.gpu_max_mhz * (1 + 1e-9)
         self.cap_level = max((i for i, f in enumerate(self.ladder) if f <= cap_mhz), default=0)
         self.level = self.cap_level
-        self.r = th.r_c_per_w[self.cooling]
-        self.tau_s = self.r * th.c_j_per_c
+        self.r = th.r_c_per_w[self.cooling]  # junction to ambient
+        self.rc = TwoNodeRC.build(th.c_die_j_per_c, th.c_j_per_c, th.r_jh_c_per_w, self.r)
         self.interval_s = th.dvfs_interval_ms * 1e-3
-        self.temp_c = self.ambient_c
+        self.temp_c = self.ambient_c  # junction (what the thermal zone reads)
+        self.heatsink_c = self.ambient_c
         self.time_s = 0.0
         self.shutdown = False  # junction reached shutdown_c: the device would power off
         self._since_tick = 0.0
+        self._last_poll_c = self.temp_c
 
     @property
     def clock_mhz(self) -> float:
@@ -151,14 +203,16 @@ class ThermalModel:
                 self._govern()
 
     def _advance(self, h: float, power_w: float) -> None:
-        target = self.ambient_c + power_w * self.r
-        self.temp_c = target + (self.temp_c - target) * math.exp(-h / self.tau_s)
+        amb = self.ambient_c
+        rise_j, rise_h = self.rc.advance(self.temp_c - amb, self.heatsink_c - amb, h, power_w)
+        self.temp_c, self.heatsink_c = amb + rise_j, amb + rise_h
 
     def _govern(self) -> None:
-        th = self.params
-        if self.temp_c >= th.shutdown_c:
+        th, t = self.params, self.temp_c
+        not_falling, self._last_poll_c = t >= self._last_poll_c, t
+        if t >= th.shutdown_c:
             self.shutdown, self.level = True, 0
-        elif self.temp_c > th.trip_c and self.level > 0:
+        elif t > th.trip_c and not_falling and self.level > 0:
             self.level -= 1
-        elif self.temp_c < th.release_c and self.level < self.cap_level:
+        elif t < th.release_c and self.level < self.cap_level:
             self.level += 1

@@ -89,16 +89,23 @@ class Profile:
 
 @dataclass(frozen=True)
 class ThermalParams:
-    """Lumped RC thermal model and DVFS policy (trip points are assumptions: not published)."""
+    """Two-node RC thermal model (die on a heatsink) and DVFS policy (trip points: assumptions).
+
+    r_c_per_w is the whole junction-to-ambient path, the number the nx16-soak fit gives; the
+    heatsink-to-ambient part is r_c_per_w[cooling] - r_jh_c_per_w.
+    """
 
     ambient_c: float
     r_c_per_w: dict[str, float]  # junction-to-ambient resistance by cooling: "fan", "passive", ...
     default_cooling: str
-    c_j_per_c: float  # lumped heat capacity
+    c_j_per_c: float  # heat capacity of the heatsink/module node (the slow one)
     trip_c: float  # DVFS steps the GPU clock down at this junction temperature
     release_c: float  # and back up below this (hysteresis)
     shutdown_c: float
     dvfs_interval_ms: float  # how often the governor acts
+    # Added by the thermal model:
+    c_die_j_per_c: float  # heat capacity of the die + package node (the fast one)
+    r_jh_c_per_w: float  # junction-to-heatsink resistance (die, TIMs, lid)
 
 
 @dataclass(frozen=True)
@@ -146,6 +153,8 @@ SCHEMA: dict[str, dict[str, Spec]] = {
         "release_c": ("float", 0, 150),
         "shutdown_c": ("float", 20, 200),
         "dvfs_interval_ms": ("float", 0.1, 1e5),
+        "c_die_j_per_c": ("float", 0.01, 1e4),
+        "r_jh_c_per_w": ("float", 0.001, 100),
     },
     "thermal.r_c_per_w": {},  # any cooling name -> ("float", ...), checked below
     "power": {
@@ -359,6 +368,13 @@ def _check_thermal(r: _Reader, t: ThermalParams) -> None:
     if not t.release_c < t.trip_c < t.shutdown_c:
         got = f"{t.release_c}, {t.trip_c}, {t.shutdown_c}"
         raise r.fail("thermal.trip_c", f"need release_c < trip_c < shutdown_c, got {got}")
+    lowest = min(t.r_c_per_w.items(), key=lambda kv: kv[1])
+    if t.r_jh_c_per_w >= lowest[1]:
+        raise r.fail(
+            "thermal.r_jh_c_per_w",
+            f"value {t.r_jh_c_per_w} must be below every junction-to-ambient resistance "
+            f"(r_c_per_w.{lowest[0]} = {lowest[1]}): the heatsink-to-ambient part must be > 0",
+        )
 
 
 def _modes(r: _Reader, gpu: dict, mem: dict, cpu: dict) -> dict[str, PowerMode]:

@@ -59,6 +59,8 @@ def test_nx_soak_has_no_clock_drop():
         soak["min_clock_mhz"] == load_profile("jetson-orin-nx-16gb").mode("MAXN_SUPER").gpu_max_mhz
     )
     assert soak["tj_max_c"] < load_profile("jetson-orin-nx-16gb").thermal.trip_c
+    # 45 minutes is many heatsink time constants: the two-node model ends at ambient + P * R_total
+    assert soak["tj_max_c"] == pytest.approx(cal.measured("nx16-soak.tj_max_c"), abs=0.05)
 
 
 def test_range_error_is_zero_inside_and_distance_outside():

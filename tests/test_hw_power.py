@@ -1,14 +1,16 @@
-"""Power model and RC thermal model with the DVFS governor."""
+"""Power model, two-node RC thermal model and the step_wise DVFS governor."""
 
 from __future__ import annotations
 
-import math
+from collections import Counter
 
+import numpy as np
 import pytest
+import scipy.linalg
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from orin_emu.calibration import gemm_kernel
+from orin_emu.calibration import gemm_activity, gemm_kernel
 from orin_emu.errors import EmuError
 from orin_emu.hardware import KernelTable
 from orin_emu.power import (
@@ -18,23 +20,48 @@ from orin_emu.power import (
     gpu_voltage_frac,
     module_power_w,
 )
-from orin_emu.profile import load_profile
+from orin_emu.profile import PROFILES_DIR, load_profile
 
 NX = load_profile("jetson-orin-nx-16gb")
 SUPER = NX.mode("MAXN_SUPER")
 AGX = load_profile("jetson-agx-orin-64gb")
+TRIP, RELEASE = NX.thermal.trip_c, NX.thermal.release_c
+POLL_S = NX.thermal.dvfs_interval_ms * 1e-3
 
 
-def test_heats_toward_ambient_plus_p_times_r():
+def test_step_response_has_a_fast_die_rise_and_a_slow_heatsink_tail():
     th = ThermalModel(NX, SUPER, ambient_c=30.0, enabled=False)
-    p = 10.0
-    target = 30.0 + p * th.r
-    th.step(th.tau_s, p)
-    assert th.temp_c == pytest.approx(target - (target - 30.0) * math.exp(-1), rel=1e-9)
-    th.step(20 * th.tau_s, p)
-    assert th.temp_c == pytest.approx(target, abs=1e-3)
-    th.step(20 * th.tau_s, 0.0)
-    assert th.temp_c == pytest.approx(30.0, abs=1e-3)
+    fast, slow = th.rc.time_constants_s
+    assert fast < 2.0 and slow > 100 * fast
+    p, r_jh = 10.0, NX.thermal.r_jh_c_per_w
+    th.step(5 * fast, p)  # the die has risen by ~P * R_jh, the heatsink has hardly moved
+    assert th.temp_c - 30.0 == pytest.approx(p * r_jh, rel=0.1)
+    assert th.heatsink_c - 30.0 < 0.03 * p * th.rc.r_ha
+    th.step(slow, p)  # the tail: one slow time constant later ~63% of the heatsink's way
+    assert th.heatsink_c - 30.0 == pytest.approx(p * th.rc.r_ha * (1 - np.exp(-1)), rel=0.02)
+    th.step(30 * slow, p)
+    assert th.temp_c == pytest.approx(30.0 + p * th.r, abs=1e-6)  # ambient + P * R_total
+    assert th.temp_c == pytest.approx(th.steady_state_c(p), abs=1e-6)
+    assert th.heatsink_c == pytest.approx(30.0 + p * th.rc.r_ha, abs=1e-6)
+    th.step(30 * slow, 0.0)
+    assert th.temp_c == pytest.approx(30.0, abs=1e-6)
+
+
+@pytest.mark.parametrize("h", [0.0, 0.01, POLL_S, 1.0, 37.0, 900.0])
+def test_closed_form_equals_the_matrix_exponential(h):
+    """x' = A x + b P integrated by scipy's expm of the augmented matrix [[A, b], [0, 0]]."""
+    t = AGX.thermal
+    th = ThermalModel(AGX, AGX.mode("MAXN"), cooling="passive", enabled=False)
+    c_j, c_h, r_jh, r_ha = t.c_die_j_per_c, t.c_j_per_c, t.r_jh_c_per_w, th.rc.r_ha
+    aug = np.zeros((3, 3))
+    aug[:2, :2] = [
+        [-1 / (c_j * r_jh), 1 / (c_j * r_jh)],
+        [1 / (c_h * r_jh), -(1 / r_jh + 1 / r_ha) / c_h],
+    ]
+    aug[0, 2] = 1 / c_j
+    for rise, p in (((0.0, 0.0), 25.0), ((40.0, 31.0), 3.0), ((5.0, 20.0), 60.0)):
+        want = scipy.linalg.expm(aug * h) @ np.array([*rise, p])
+        assert th.rc.advance(*rise, h, p) == pytest.approx(tuple(want[:2]), rel=1e-9, abs=1e-12)
 
 
 def test_many_small_steps_equal_one_big_step():
@@ -42,37 +69,78 @@ def test_many_small_steps_equal_one_big_step():
     for _ in range(1000):
         a.step(0.05, 20.0)
     b.step(50.0, 20.0)
-    assert a.temp_c == pytest.approx(b.temp_c, rel=1e-9)
+    assert (a.temp_c, a.heatsink_c) == pytest.approx((b.temp_c, b.heatsink_c), rel=1e-9)
     assert a.time_s == pytest.approx(50.0)
+
+
+def _clock_power(profile, mode_name):
+    """Module power at each ladder clock for a compute-bound GEMM load (work rate ~ clock)."""
+    mode = profile.mode(mode_name)
+    top = gemm_activity(profile, mode_name)
+    watts = {}
+    for f in mode.gpu_clock_steps_mhz:
+        s = 0.5 * f / mode.gpu_max_mhz  # half duty cycle: a nav loop's GPU share
+        act = Activity(0.5, {"fp16": top.flops_per_s["fp16"] * s}, top.dram_bytes_per_s * s)
+        watts[f] = module_power_w(profile, mode, f, act)
+    return mode, watts
+
+
+def test_sustained_overload_settles_at_an_intermediate_clock_near_the_trip():
+    mode, watts = _clock_power(AGX, "MAXN")
+    th = ThermalModel(AGX, mode, ambient_c=50.0, cooling="passive")
+    trip, release = AGX.thermal.trip_c, AGX.thermal.release_c
+    ladder = mode.gpu_clock_steps_mhz
+    assert th.steady_state_c(watts[ladder[-1]]) > trip + 30  # far beyond the cooling at full clock
+    # physics: the highest clock whose steady state is below the trip, inside the hysteresis band
+    expect = max(f for f in ladder if th.steady_state_c(watts[f]) <= trip)
+    assert release <= th.steady_state_c(watts[expect]) and ladder[0] < expect < ladder[-1]
+    poll = AGX.thermal.dvfs_interval_ms * 1e-3
+    log = []
+    for _ in range(int(3 * 3600 / poll)):  # 3 hours, power follows the clock every poll
+        th.step(poll, watts[th.clock_mhz])
+        log.append((th.temp_c, th.clock_mhz))
+    temps, clocks = zip(*log[len(log) * 2 // 3 :], strict=True)  # the last hour
+    assert Counter(clocks) == {expect: len(clocks)}  # settled on one step, neither max nor min
+    assert trip - 5 <= min(temps) and max(temps) <= trip + 0.5
+    assert min(c for _, c in log) == expect  # stepped down to it without overshooting
+    assert max(t for t, _ in log) < trip + 1 and not th.shutdown
+
+
+def test_rising_above_trip_steps_down_once_per_poll():
+    th = ThermalModel(NX, SUPER)
+    p = 40.0  # more than the heatsink sheds at 80 C: the junction keeps rising
+    th.temp_c, th.heatsink_c = TRIP + 1, TRIP + 1 - p * NX.thermal.r_jh_c_per_w
+    th.step(POLL_S * 3, p)
+    assert th.level == th.cap_level - 3 and TRIP < th.temp_c < NX.thermal.shutdown_c
+
+
+def test_falling_above_trip_holds_the_clock():
+    th = ThermalModel(NX, SUPER)
+    th.temp_c = th.heatsink_c = TRIP + 3
+    th.step(POLL_S * 10, 0.0)  # the first poll sees a rise from ambient: one step; then falling
+    assert th.temp_c > TRIP and th.level == th.cap_level - 1
 
 
 def test_throttles_at_trip_and_recovers_with_hysteresis():
     th = ThermalModel(NX, SUPER, cooling="passive")
     top = th.clock_mhz
-    hot = (NX.thermal.trip_c + 10 - th.ambient_c) / th.r  # steady state 10 C above trip
-    while th.temp_c <= NX.thermal.trip_c:
+    hot = (TRIP + 10 - th.ambient_c) / th.r  # steady state 10 C above trip
+    while th.temp_c <= TRIP:
         assert th.clock_mhz == top
-        th.step(0.1, hot)
-    th.step(0.2, hot)
+        th.step(POLL_S, hot)
+    th.step(2 * POLL_S, hot)
     assert th.throttled and th.clock_mhz < top
-    # cool down: the clock stays low until the temperature falls below release_c
-    seen_release = False
+    # cool down: the clock holds between release and trip, and rises only below release_c
+    low, seen_release = th.clock_mhz, False
     for _ in range(100000):
-        th.step(0.1, 0.0)
-        if th.temp_c >= NX.thermal.release_c:
-            assert th.clock_mhz < top or seen_release
+        th.step(POLL_S, 0.0)
+        if th.temp_c >= RELEASE:
+            assert th.clock_mhz <= low or seen_release
         else:
             seen_release = True
         if th.clock_mhz == top:
             break
-    assert seen_release and th.clock_mhz == top and th.temp_c < NX.thermal.release_c
-
-
-def test_governor_steps_one_ladder_step_per_interval():
-    th = ThermalModel(NX, SUPER)
-    th.temp_c = NX.thermal.trip_c + 5
-    th.step(NX.thermal.dvfs_interval_ms * 1e-3 * 3, 200.0)
-    assert th.level == th.cap_level - 3
+    assert seen_release and th.clock_mhz == top and th.temp_c < RELEASE
 
 
 def test_clock_cap_snaps_down_to_the_ladder_and_is_never_exceeded():
@@ -155,4 +223,15 @@ def test_temperature_stays_between_ambient_and_steady_state(p, dt, n):
     th = ThermalModel(NX, SUPER, enabled=False)
     for _ in range(n):
         th.step(dt, p)
-    assert th.ambient_c - 1e-9 <= th.temp_c <= th.steady_state_c(p) + 1e-9
+    assert th.ambient_c - 1e-9 <= th.heatsink_c <= th.temp_c + 1e-9  # heat flows die -> sink
+    assert th.temp_c <= th.steady_state_c(p) + 1e-9
+
+
+def test_junction_to_heatsink_must_leave_room_for_the_heatsink(tmp_path):
+    text = (PROFILES_DIR / "jetson-agx-orin-64gb.toml").read_text()
+    old = "r_jh_c_per_w = { value = 0.4,"
+    assert old in text
+    path = tmp_path / "bad.toml"
+    path.write_text(text.replace(old, "r_jh_c_per_w = { value = 1.0,"))  # = the fan's total
+    with pytest.raises(EmuError, match=r"'thermal.r_jh_c_per_w'.*r_c_per_w.fan = 1.0"):
+        load_profile(str(path))
