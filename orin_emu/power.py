@@ -1,4 +1,4 @@
-"""Module power from activity, and a lumped RC thermal model with a DVFS governor.
+"""Module power from activity, and a two-node RC thermal model with a step_wise DVFS governor.
 
 Power model (parameters in the profile's [power] table, fitted ones in gpu_efficiency.json):
   P = static + gpu_idle
@@ -11,6 +11,7 @@ DVFS voltage tables are not published; dynamic energy per operation ~ C V^2).
 Thermal model: two nodes in series, a fast die (junction) on a slow heatsink/module,
   C_die dTj/dt = P - (Tj - Th) / R_jh
   C_hs  dTh/dt = (Tj - Th) / R_jh - (Th - ambient) / R_ha,    R_jh + R_ha = R (fitted, by cooling)
+([thermal] c_die_j_per_c, c_j_per_c, r_jh_c_per_w, r_c_per_w[cooling]),
 integrated exactly over each interval of constant power (Sylvester's formula for the 2x2
 matrix exponential). The die node is what lets throttling settle: a clock step changes Tj by
 about dP * R_jh within a second, while the heatsink drifts over minutes.
