@@ -33,5 +33,7 @@ last token -> action logits, ``after_layer``), final_head (final norm + action h
 (final norm + vocabulary projection, for token decoding). Several segments may share one ONNX
 file. Segment graphs may have symbolic dims named ``seq`` (tokens in this pass) and ``past``
 (tokens already in the KV cache); the emulator binds them per pass. ``params`` is the parameter
-count of one instance of the segment (the exporter's count, for cross-checks).
+count of one instance of the segment (the exporter's count, for cross-checks). A segment may
+carry its own ``precision`` (e.g. FP16 vision and heads beside an NF4 decoder); the emulator
+prices it in that format unless the user asks for another.
 """

@@ -124,7 +124,7 @@ class SegmentedModel:
     ) -> list[Kernel]:
         """Kernels of one pass of a segment (memory + disk cached)."""
         seg = self.segment(segment_name)
-        precision = self._precision(precision)
+        precision = self._precision(precision, seg)
         _check_options(runtime, nf4_kernel)
         dims = self._dims(seg, seq, past)
         mem_key = (segment_name, *sorted(dims.items()), runtime, precision, nf4_kernel)
@@ -151,23 +151,27 @@ class SegmentedModel:
 
     def weight_bytes(self, precision: str | None = None) -> dict[str, int]:
         """Stored weight bytes of one instance of each segment (with scales/absmax)."""
-        precision = self._precision(precision)
         out = {}
         for seg in self.segments:
+            seg_precision = self._precision(precision, seg)
             key = make_key(
-                kind="weights", graph=self._graph_sha(seg), precision=precision, role=seg["role"]
+                kind="weights", graph=self._graph_sha(seg), precision=seg_precision, role=seg["role"]
             )
             value = self.cache.get(key)
             if not isinstance(value, int):
                 nodes = self.trace(seg["name"], **WEIGHT_DIMS)
-                value = stored_weight_bytes(self._reprice(nodes, precision, seg))
+                value = stored_weight_bytes(self._reprice(nodes, seg_precision, seg))
                 self.cache.put(key, value)
             out[seg["name"]] = value
         return out
 
     # ---- helpers
-    def _precision(self, precision: str | None) -> str | None:
-        precision = precision if precision is not None else self.manifest.get("precision")
+    def _precision(self, precision: str | None, seg: dict) -> str | None:
+        """The format to price ``seg``'s weights in: the caller's, else the segment's own stored
+        precision (an exporter may keep vision or heads FP16 beside an NF4 decoder), else the
+        manifest's."""
+        if precision is None:
+            precision = seg.get("precision") or self.manifest.get("precision")
         if precision is not None and precision not in PRECISIONS:
             raise EmuError(f"unknown precision {precision!r}; allowed: {', '.join(PRECISIONS)}")
         return precision
