@@ -155,7 +155,10 @@ class SegmentedModel:
         for seg in self.segments:
             seg_precision = self._precision(precision, seg)
             key = make_key(
-                kind="weights", graph=self._graph_sha(seg), precision=seg_precision, role=seg["role"]
+                kind="weights",
+                graph=self._graph_sha(seg),
+                precision=seg_precision,
+                role=seg["role"],
             )
             value = self.cache.get(key)
             if not isinstance(value, int):
