@@ -11,21 +11,17 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import os
 from collections.abc import Sequence
 from pathlib import Path
 
 from edgenav.errors import EdgeNavError
+from edgenav.paths import cache_root
 from orin_emu.report import RunResult
 
 PRECISIONS = ("fp16", "w8a8", "w8a16", "w4a16", "nf4")
 WORKLOADS = ("nav-step", "vla-actions", "llm-decode", "single-pass")
 RUNTIMES = ("tensorrt", "torch-eager", "mlc")
 NF4_KERNELS = ("bnb", "fused")
-
-
-def cache_root() -> Path:
-    return Path(os.environ.get("EDGENAV_CACHE") or Path.home() / ".cache" / "edgenav")
 
 
 def _int_list(text: str) -> tuple[int, ...]:

@@ -14,12 +14,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 
 from edgenav.errors import EdgeNavError
+from edgenav.paths import cache_root
 
 AGENTS = ("oracle", "random")
 DEFAULT_SCENES = {"test": 3, "val": 2, "train": 8}  # per family (episodes.generate_dataset)
@@ -91,8 +91,7 @@ def default_data(seed: int, split: str) -> Path:
     """The cached default dataset for ``seed`` (generated on first use, only ``split``)."""
     from edgenav.env.episodes import generate_dataset
 
-    root = Path(os.environ.get("EDGENAV_CACHE", Path.home() / ".cache" / "edgenav"))
-    out = root / "objectnav" / f"default-seed{seed}"
+    out = cache_root() / "objectnav" / f"default-seed{seed}"
     if not (out / f"{split}.json.gz").is_file():
         generate_dataset(
             out,
