@@ -28,6 +28,11 @@ REF_CPU_MHZ = 2201.6
 
 FIT_FILE = "runtime_fit.json"
 
+# Segment roles whose weights stay FP16 whatever --precision says, by default: bitsandbytes/
+# transformers skip the output embedding when quantizing, and TensorRT-LLM/AWQ leave lm_head
+# unquantized by default. A runtime that quantizes them too overrides ``Runtime.fp16_roles``.
+FP16_ROLES = frozenset({"lm_head"})
+
 
 @dataclass(frozen=True)
 class Runtime:
@@ -41,7 +46,7 @@ class Runtime:
     sync_us: float  # CPU cost of a device-to-host copy + stream sync of a few bytes
     gpu_gap_us: float = 0.0  # GPU idle between dependent kernels beyond the HW launch latency
     token_us: float = 0.0  # host work per decoded token (sampling, stop check, detokenise)
-    quantized_lm_head: bool = False  # the vocabulary projection is stored in --precision too
+    fp16_roles: frozenset[str] = FP16_ROLES  # roles kept FP16 under any --precision
     source: str = ""
 
     def unit_cpu_us(self, n_kernels: int) -> float:
@@ -90,7 +95,7 @@ _DEFAULTS: dict[str, Runtime] = {
         segment_us=10.0,
         whole_segment=True,
         sync_us=20.0,
-        quantized_lm_head=True,
+        fp16_roles=frozenset(),
         source="assumed: TVM packed call 2 us + launch; gpu_gap_us, token_us fitted",
     ),
 }

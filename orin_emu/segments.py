@@ -4,7 +4,8 @@
 and exit indices; see ``orin_emu/manifest.py``). ``kernels`` traces a segment with its dims
 bound (``seq``, ``past``; ``batch``/``batch_size`` = 1), re-prices its weights and lowers it for
 a runtime; results are cached in memory and on disk (``orin_emu.cache``). ``weight_bytes`` is
-the stored size of one instance of each segment in a precision.
+the stored size of one instance of each segment in a precision. Both keep the roles a runtime
+stores FP16 (``Runtime.fp16_roles``: lm_head, except under MLC) in FP16 whatever the precision.
 """
 
 from __future__ import annotations
@@ -21,13 +22,11 @@ from orin_emu.errors import EmuError
 from orin_emu.ir import Kernel, OpNode
 from orin_emu.lowering import NF4_KERNELS, PRECISIONS, RUNTIMES, lower, reprice_weights
 from orin_emu.onnx_trace import stored_weight_bytes, trace_onnx
+from orin_emu.runtime import FP16_ROLES, get_runtime
 
 FORMAT = "orin-emu-segments/1"
 ROLES = ("vision", "embed", "decoder", "exit_head", "final_head", "lm_head", "single")
 WEIGHT_DIMS = {"seq": 1, "past": 1}  # weights do not depend on dims; any small binding works
-# The vocabulary projection keeps FP16 weights in every format: bitsandbytes/transformers skip
-# the output embedding when quantizing, and TensorRT-LLM/AWQ leave lm_head unquantized by default.
-FP16_ROLES = {"lm_head"}
 
 
 class SegmentedModel:
@@ -124,8 +123,8 @@ class SegmentedModel:
     ) -> list[Kernel]:
         """Kernels of one pass of a segment (memory + disk cached)."""
         seg = self.segment(segment_name)
-        precision = self._precision(precision, seg)
         _check_options(runtime, nf4_kernel)
+        precision = self._precision(precision, seg, runtime)
         dims = self._dims(seg, seq, past)
         mem_key = (segment_name, *sorted(dims.items()), runtime, precision, nf4_kernel)
         if mem_key in self._kernels:
@@ -134,56 +133,50 @@ class SegmentedModel:
             kind="kernels",
             graph=self._graph_sha(seg),
             segment=segment_name,
-            role=seg["role"],
             dims=dims,
             runtime=runtime,
-            precision=precision,
+            weight_precision=precision,
             nf4_kernel=nf4_kernel,
         )
         kernels = self.cache.kernels(disk_key)
         if kernels is None:
             nodes = self.trace(segment_name, seq=seq, past=past)
-            repriced = self._reprice(nodes, precision, seg)
+            repriced = _reprice(nodes, precision)
             kernels = self._relabel(lower(repriced, runtime, nf4_kernel), seg)
             self.cache.put(disk_key, kernels_to_json(kernels))
         self._kernels[mem_key] = kernels
         return kernels
 
-    def weight_bytes(self, precision: str | None = None) -> dict[str, int]:
-        """Stored weight bytes of one instance of each segment (with scales/absmax)."""
+    def weight_bytes(
+        self, precision: str | None = None, runtime: str | None = None
+    ) -> dict[str, int]:
+        """Stored weight bytes of one instance of each segment (with scales/absmax), as
+        ``runtime`` stores them (no runtime: the FP16-kept roles of bitsandbytes/TensorRT)."""
         out = {}
         for seg in self.segments:
-            seg_precision = self._precision(precision, seg)
+            seg_precision = self._precision(precision, seg, runtime)
             key = make_key(
-                kind="weights",
-                graph=self._graph_sha(seg),
-                precision=seg_precision,
-                role=seg["role"],
+                kind="weights", graph=self._graph_sha(seg), weight_precision=seg_precision
             )
             value = self.cache.get(key)
             if not isinstance(value, int):
                 nodes = self.trace(seg["name"], **WEIGHT_DIMS)
-                value = stored_weight_bytes(self._reprice(nodes, seg_precision, seg))
+                value = stored_weight_bytes(_reprice(nodes, seg_precision))
                 self.cache.put(key, value)
             out[seg["name"]] = value
         return out
 
     # ---- helpers
-    def _precision(self, precision: str | None, seg: dict) -> str | None:
+    def _precision(self, precision: str | None, seg: dict, runtime: str | None) -> str | None:
         """The format to price ``seg``'s weights in: the caller's, else the segment's own stored
         precision (an exporter may keep vision or heads FP16 beside an NF4 decoder), else the
-        manifest's."""
+        manifest's; FP16 for the roles ``runtime`` keeps FP16 (None: the default roles)."""
         if precision is None:
             precision = seg.get("precision") or self.manifest.get("precision")
         if precision is not None and precision not in PRECISIONS:
             raise EmuError(f"unknown precision {precision!r}; allowed: {', '.join(PRECISIONS)}")
-        return precision
-
-    @staticmethod
-    def _reprice(nodes: list[OpNode], precision: str | None, seg: dict) -> list[OpNode]:
-        if precision is None:
-            return nodes
-        return reprice_weights(nodes, "fp16" if seg["role"] in FP16_ROLES else precision)
+        kept = FP16_ROLES if runtime is None else get_runtime(runtime, fitted=False).fp16_roles
+        return "fp16" if precision is not None and seg["role"] in kept else precision
 
     def _graph_sha(self, seg: dict) -> str:
         if seg["onnx"] not in self._sha:
@@ -195,6 +188,10 @@ class SegmentedModel:
         if self._files.count(seg["onnx"]) == 1:
             return kernels
         return [dataclasses.replace(k, segment=seg["name"]) for k in kernels]
+
+
+def _reprice(nodes: list[OpNode], precision: str | None) -> list[OpNode]:
+    return nodes if precision is None else reprice_weights(nodes, precision)
 
 
 def graph_dim_names(path: Path) -> set[str]:

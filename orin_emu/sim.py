@@ -35,7 +35,6 @@ from orin_emu.chrome_trace import write_trace
 from orin_emu.errors import EmuError
 from orin_emu.hardware import KernelTable
 from orin_emu.ir import Kernel
-from orin_emu.lowering import lower, reprice_weights
 from orin_emu.memory import MemoryReport, peak_memory
 from orin_emu.power import Activity, ThermalModel, module_power_w
 from orin_emu.profile import Profile
@@ -185,21 +184,14 @@ class ChunkPricer:
         key = (segment, seq, past)
         if key in self._kernels:
             return self._kernels[key]
-        role = next((s.get("role") for s in self.model.segments if s["name"] == segment), None)
-        rt = self.runtime.name
-        if self.runtime.quantized_lm_head and role == "lm_head" and self.precision:
-            # SegmentedModel keeps lm_head FP16 (right for bnb/TensorRT); this runtime does not.
-            nodes = reprice_weights(self.model.trace(segment, seq=seq, past=past), self.precision)
-            kernels = lower(nodes, rt, self.nf4_kernel)
-        else:
-            kernels = self.model.kernels(
-                segment,
-                seq=seq,
-                past=past,
-                runtime=rt,
-                precision=self.precision,
-                nf4_kernel=self.nf4_kernel,
-            )
+        kernels = self.model.kernels(
+            segment,
+            seq=seq,
+            past=past,
+            runtime=self.runtime.name,
+            precision=self.precision,
+            nf4_kernel=self.nf4_kernel,
+        )
         self._kernels[key] = kernels
         return kernels
 
@@ -558,9 +550,12 @@ class Simulator:
         return self.rec
 
 
-def _weights_by_instance(model, plan: StepPlan, precision: str | None) -> dict[str, int]:
-    """Stored weight bytes of every segment instance the plan runs (decoder once per layer)."""
-    per_segment = model.weight_bytes(precision)
+def _weights_by_instance(
+    model, plan: StepPlan, precision: str | None, runtime: str
+) -> dict[str, int]:
+    """Stored weight bytes of every segment instance the plan runs (decoder once per layer), in
+    the format ``runtime`` stores them (MLC quantizes lm_head too)."""
+    per_segment = model.weight_bytes(precision, runtime=runtime)
     used = {p.segment for chunk in plan.chunks for p in chunk.passes}
     out = {}
     for seg in model.segments:
@@ -585,7 +580,7 @@ def plan_memory(model, plan: StepPlan, pricer: ChunkPricer, profile: Profile) ->
             kv_pass,
         )
     return peak_memory(
-        weights_by_segment=_weights_by_instance(model, plan, pricer.precision),
+        weights_by_segment=_weights_by_instance(model, plan, pricer.precision, pricer.runtime.name),
         chunks=chunks,
         kv_pass=kv_pass,
         num_kv_layers=model.num_layers,

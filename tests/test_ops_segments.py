@@ -94,6 +94,23 @@ def test_weight_bytes_per_precision(export_dir, tmp_path):
     assert m.weight_bytes() == fp16  # the manifest's precision
 
 
+def test_lm_head_precision_follows_the_runtime(export_dir, tmp_path):
+    """MLC's q4f16 quantizes lm_head too; bitsandbytes/TensorRT keep it FP16 (kernels, memory)."""
+    m = load(export_dir, tmp_path)
+
+    def head(runtime):
+        ks = m.kernels("lm_head", seq=1, runtime=runtime, precision="w4a16")
+        return sum(k.weight_bytes for k in ks)
+
+    fp16 = D * 100 * 2
+    assert head("tensorrt") == head("torch-eager") == fp16
+    assert head("mlc") < 0.35 * fp16
+    mlc = m.weight_bytes("w4a16", runtime="mlc")
+    assert mlc["lm_head"] == head("mlc") == mlc["exit_2"]  # same graph: the role decides
+    assert m.weight_bytes("w4a16", runtime="tensorrt") == m.weight_bytes("w4a16")
+    assert m.weight_bytes("w4a16")["lm_head"] == fp16
+
+
 def test_disk_cache_hit_and_corrupt_entry_rebuilt(export_dir, tmp_path, monkeypatch):
     first = load(export_dir, tmp_path).kernels("decoder", seq=4, past=2, runtime="tensorrt")
     files = list((tmp_path / "cache").rglob("*.json"))
@@ -175,6 +192,8 @@ def test_bad_calls(export_dir, tmp_path):
         m.kernels("decoder", seq=0, runtime="tensorrt")
     with pytest.raises(EmuError, match="unknown runtime"):
         m.kernels("decoder", seq=1, runtime="tvm")
+    with pytest.raises(EmuError, match="unknown runtime 'tvm'"):
+        m.weight_bytes("fp16", runtime="tvm")
     with pytest.raises(EmuError, match="manifest not found"):
         SegmentedModel.load(tmp_path / "nowhere")
     (tmp_path / "m.json").write_text("{not json")

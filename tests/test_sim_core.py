@@ -4,19 +4,25 @@ from __future__ import annotations
 
 import json
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
 from test_sim_fakes import FakeModel
 
+import orin_emu
 from orin_emu.errors import EmuError
 from orin_emu.hardware import KernelTable
 from orin_emu.profile import load_profile
-from orin_emu.sim import SimConfig, Simulator, emulate
+from orin_emu.segments import SegmentedModel
+from orin_emu.sim import SimConfig, Simulator, emulate, plan_memory
 from orin_emu.workload import WorkloadOptions, build_plan
 
 EXITS = (2, 4, 6)
 PROBS = (0.3, 0.2, 0.1)
+# The calibration models' graphs (read by path: importing orin_emu.runtime_fit would register
+# the decode calibration points for every test in this process).
+DECODE_GRAPHS = Path(orin_emu.__file__).parent / "data" / "decode_graphs"
 
 
 @pytest.fixture(scope="module")
@@ -193,15 +199,21 @@ def test_bad_sim_config(profile, bad):
         SimConfig(profile=profile, **bad)
 
 
-def test_mlc_stores_lm_head_in_the_precision(model, profile):
-    """MLC quantizes the vocabulary projection; TensorRT/bitsandbytes keep it FP16."""
-    plan = build_plan("llm-decode", model, WorkloadOptions(steps=1, new_tokens=2))
+def test_mlc_stores_lm_head_in_the_precision(profile):
+    """MLC quantizes the vocabulary projection; TensorRT/bitsandbytes keep it FP16. The rule is
+    SegmentedModel's (real graphs here, not the fake): the kernels and the memory both follow it."""
+    model = SegmentedModel.load(DECODE_GRAPHS / "tinyllama-1.1b")  # lm_head not tied to embed
+    plan = build_plan("llm-decode", model, WorkloadOptions(steps=1, prompt_tokens=4, new_tokens=2))
     head = plan.chunks[0].passes[-1]
-    weights = {}
+    weights, memory = {}, {}
     for runtime in ("mlc", "tensorrt"):
-        sim = Simulator(model, plan, SimConfig(profile=profile, runtime=runtime, precision="w4a16"))
-        weights[runtime] = sum(k.weight_bytes for k in sim.pricer.kernels(head))
+        cfg = SimConfig(profile=profile, runtime=runtime, precision="w4a16", thermal=False)
+        pricer = Simulator(model, plan, cfg).pricer
+        weights[runtime] = sum(k.weight_bytes for k in pricer.kernels(head))
+        memory[runtime] = plan_memory(model, plan, pricer, profile).weights_by_segment[head.segment]
+    assert weights["tensorrt"] > 2 * 32000 * 2048  # vocab x hidden, FP16
     assert weights["mlc"] < 0.35 * weights["tensorrt"]
+    assert memory == weights  # memory stores lm_head as the kernels read it
 
 
 def test_control_period_idles_and_counts_misses(model, profile):

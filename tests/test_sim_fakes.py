@@ -7,7 +7,8 @@ transformer formulas, so the tests can reason about expected orderings.
 
 from __future__ import annotations
 
-from orin_emu.ir import Kernel, OpNode, TensorUse
+from orin_emu.ir import Kernel, TensorUse
+from orin_emu.runtime import get_runtime
 
 WEIGHT_BYTES = {"fp16": 2.0, "w8a8": 1.0, "w8a16": 1.0, "w4a16": 0.5625, "nf4": 0.5625}
 
@@ -80,8 +81,9 @@ class FakeModel:
 
     def kernels(self, segment, *, seq, past=0, runtime, precision=None, nf4_kernel="bnb"):
         self.calls.append((segment, seq, past, runtime, precision))
-        # like SegmentedModel: the vocabulary projection keeps FP16 weights in every format
-        wb = WEIGHT_BYTES["fp16" if segment == "lm_head" else precision or "fp16"]
+        # like SegmentedModel: the runtime's FP16 roles (lm_head, except under MLC) stay FP16
+        kept = segment in get_runtime(runtime, fitted=False).fp16_roles  # name == role here
+        wb = WEIGHT_BYTES["fp16" if kept else precision or "fp16"]
         d = self.d
         x = _t(f"{segment}.in", (1, seq, d))
         if segment == "decoder":
@@ -153,28 +155,11 @@ class FakeModel:
         k2, _ = self._gemm("head", 1, out_dim, d, wb, h, segment)
         return [k1, k2]
 
-    def trace(self, segment, *, seq, past=0):
-        """The FP16 kernels as ONNX-like nodes (for runtimes that re-price a segment)."""
-        ops = {"gemm": "MatMul", "norm": "ReduceMean", "attention": "Attention"}
-        return [
-            OpNode(
-                k.name,
-                ops.get(k.kind, "Add"),
-                "",
-                k.kind,
-                k.flops,
-                k.inputs,
-                k.outputs,
-                segment=segment,
-                gemm_mnk=k.gemm_mnk,
-            )
-            for k in self.kernels(segment, seq=seq, past=past, runtime="tensorrt")
-        ]
-
-    def weight_bytes(self, precision=None):
+    def weight_bytes(self, precision=None, runtime=None):
         out = {}
         for seg in self.segments:
-            ks = self.kernels(seg["name"], seq=1, runtime="tensorrt", precision=precision)
+            rt = runtime or "tensorrt"  # no runtime: the default FP16 roles, as SegmentedModel
+            ks = self.kernels(seg["name"], seq=1, runtime=rt, precision=precision)
             out[seg["name"]] = int(sum(k.weight_bytes for k in ks))
         return out
 
