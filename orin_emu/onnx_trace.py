@@ -4,8 +4,8 @@ Steps: load without external data (paths are checked to stay inside the model's 
 weights are never read: tracing needs shapes only), classify graph inputs as weights or real
 inputs, bind symbolic dims, run ONNX shape inference (strict where it can, with data
 propagation so exporter-built Reshape targets resolve) and, where com.microsoft ops leave
-tensors unshaped, onnxruntime's symbolic shape inference; then every node is priced through
-the registry in ``ops``.
+tensors unshaped, onnxruntime's symbolic shape inference (after rewriting Constant nodes to
+the one attribute form it reads); then every node is priced through the registry in ``ops``.
 
 Weights vs activations (weightless graphs)
 ------------------------------------------
@@ -40,6 +40,7 @@ import math
 import re
 from pathlib import Path
 
+import numpy as np
 import onnx
 from google.protobuf.message import DecodeError
 
@@ -336,9 +337,33 @@ def _apply_known_shapes(proto: onnx.ModelProto, shapes: dict) -> bool:
     return added
 
 
+# Constant attribute -> (numpy dtype, scalar?) of the equivalent ``value`` tensor
+_CONSTANT_FORMS = {
+    "value_int": (np.int64, True),
+    "value_ints": (np.int64, False),
+    "value_float": (np.float32, True),
+    "value_floats": (np.float32, False),
+}
+
+
+def _constants_as_tensors(proto: onnx.ModelProto) -> None:
+    """Rewrite Constant(value_ints=...) and friends as Constant(value=tensor), in place: same
+    semantics, and ORT's symbolic inference reads only the ``value`` form (it crashes with
+    "'NoneType' object has no attribute 'HasField'" on the others, which exporters emit)."""
+    for node in proto.graph.node:
+        if node.op_type != "Constant" or node.attribute[0].name not in _CONSTANT_FORMS:
+            continue
+        dtype, scalar = _CONSTANT_FORMS[node.attribute[0].name]
+        value = np.asarray(onnx.helper.get_attribute_value(node.attribute[0]), dtype=dtype)
+        tensor = onnx.numpy_helper.from_array(value.reshape(()) if scalar else value)
+        del node.attribute[:]
+        node.attribute.append(onnx.helper.make_attribute("value", tensor))
+
+
 def _symbolic_infer(proto: onnx.ModelProto, label: str) -> onnx.ModelProto:
     from onnxruntime.tools.symbolic_shape_infer import SymbolicShapeInference
 
+    _constants_as_tensors(proto)
     try:
         out = SymbolicShapeInference.infer_shapes(proto, auto_merge=True)
     except Exception as exc:  # ORT raises bare Exceptions for unsupported graphs

@@ -189,6 +189,16 @@ def test_hooks_add_segments_and_rewrite_graphs(tmp_path):
     assert json.loads(manifest.read_text())["tokens"] == {"prompt": 7}
 
 
+def test_export_without_lm_head_is_its_own_cache_entry(tmp_path):
+    manifest = export_segments(TEXT, tmp_path, lm_head=False)
+    names = [s["name"] for s in json.loads(manifest.read_text())["segments"]]
+    assert names == ["embed", "decoder"] and not (tmp_path / "lm_head.onnx").exists()
+    key = (tmp_path / KEY_FILE).read_text()
+    export_segments(TEXT, tmp_path)  # same options but the head: a new key, a re-export
+    assert (tmp_path / KEY_FILE).read_text() != key
+    assert [s["role"] for s in json.loads(manifest.read_text())["segments"]][-1] == "lm_head"
+
+
 @pytest.mark.parametrize(
     "arch, kwargs, match",
     [

@@ -169,6 +169,33 @@ def test_matmul_nbits_bytes_exact_with_zero_points():
     assert node.flops == 2 * 2 * n * k
 
 
+def test_matmul_nbits_with_constant_ints_reshape():
+    """As exporters write it: Constant(value_ints) Reshape targets next to a com.microsoft op
+    (ORT's symbolic inference reads only Constant(value=tensor))."""
+    k, n, bs, seq = 64, 32, 32, 3
+    blocks = k // bs
+    nbits = helper.make_node("MatMulNBits", ["x", "b", "s"], ["y"], name="n4",
+                             domain="com.microsoft", K=k, N=n, bits=4, block_size=bs)  # fmt: skip
+    m = model(
+        [
+            nbits,
+            helper.make_node("Constant", [], ["target"], name="c", value_ints=[1, -1, 4, 8]),
+            helper.make_node("Reshape", ["y", "target"], ["out"], name="r"),
+        ],
+        [("x", F16, [1, "seq", k])],
+        [("out", F16, [1, "seq", 4, 8])],
+        [weight("b", (n, blocks, bs * 4 // 8), np.uint8), weight("s", (n, blocks))],
+        ms=True,
+    )
+    nodes = trace_onnx(m, {"seq": seq})
+    mm, reshape = only(nodes, "MatMulNBits"), only(nodes, "Reshape")
+    assert mm.outputs[0].shape == (1, seq, n) and mm.outputs[0].nbytes == seq * n * 2
+    assert mm.weight_bytes == n * k // 2 + n * blocks * 2
+    assert mm.flops == 2 * seq * n * k and mm.gemm_mnk == (seq, n, k)
+    assert reshape.kind == "view" and reshape.outputs[0].shape == (1, seq, 4, 8)
+    assert only(nodes, "Constant").outputs[0].shape == (4,)
+
+
 def test_dynamic_int8_matmul_integer():
     zero = numpy_helper.from_array(np.array(0, np.int8), "wz")
     m = model(

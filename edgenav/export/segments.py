@@ -3,7 +3,8 @@
 Segments: ``vision`` (VLA only: encoders + projector, pixels [1, C, H, W] -> tokens),
 ``embed`` (token ids [1, seq] -> hidden), ``decoder`` (one layer: hidden [1, seq, d], cos/sin
 [1, seq, head_dim], past_key/past_value [1, n_kv, past, head_dim] -> hidden, present key/value)
-and ``lm_head`` (final norm + vocabulary projection of the last token).
+and ``lm_head`` (final norm + vocabulary projection of the last token; ``lm_head=False`` leaves
+it out, for models whose own heads replace the vocabulary projection).
 
 Weightless (the default, for 7B-scale configs): modules and inputs live on the ``meta`` device,
 the graphs declare every weight as a graph input with its shape but hold no data, and ONE decoder
@@ -151,8 +152,8 @@ def vision_segments(ctx: ExportContext) -> list[Segment]:
                     ("vision_tokens",))]  # fmt: skip
 
 
-def backbone_segments(ctx: ExportContext) -> list[Segment]:
-    """embed, decoder layer(s) and lm_head of the Llama backbone."""
+def backbone_segments(ctx: ExportContext, lm_head: bool = True) -> list[Segment]:
+    """embed, decoder layer(s) and (``lm_head``) the vocabulary head of the Llama backbone."""
     cfg, bb, seq = ctx.text, ctx.backbone, ctx.seq
     ids = ctx.tensor(1, seq, dtype=torch.int64)
     hidden = ctx.tensor(1, seq, cfg.hidden_size)
@@ -171,15 +172,14 @@ def backbone_segments(ctx: ExportContext) -> list[Segment]:
                 bb.layers[g[0] - 1], dec_inputs, dec_outputs, dec_dynamic, {"layers": g})
         for g in groups
     ]  # fmt: skip
-    lm_head = ctx.model.lm_head
+    embed = Segment("embed", "embed", bb.embed_tokens, {"input_ids": ids}, ("hidden",),
+                    {"input_ids": {1: "seq"}})  # fmt: skip
+    if not lm_head:
+        return [embed, *decoders]
     tied = {"shares_weights_with": "embed"} if cfg.tie_word_embeddings else {}
-    return [
-        Segment("embed", "embed", bb.embed_tokens, {"input_ids": ids}, ("hidden",),
-                {"input_ids": {1: "seq"}}),
-        *decoders,
-        Segment("lm_head", "lm_head", LMHeadSegment(bb.norm, lm_head), {"hidden": hidden},
-                ("logits",), {"hidden": {1: "seq"}}, tied),
-    ]  # fmt: skip
+    head = Segment("lm_head", "lm_head", LMHeadSegment(bb.norm, ctx.model.lm_head),
+                   {"hidden": hidden}, ("logits",), {"hidden": {1: "seq"}}, tied)  # fmt: skip
+    return [embed, *decoders, head]
 
 
 # ----------------------------------------------------------------------------- export
@@ -400,6 +400,7 @@ def export_segments(
     dtype: torch.dtype | None = None,
     variant: str = "base",
     exit_layers: tuple[int, ...] = (),
+    lm_head: bool = True,
     extra_segments: SegmentFn | None = None,
     post_process: PostProcess | None = None,
     cache_key: str | None = None,
@@ -409,7 +410,8 @@ def export_segments(
 
     ``dtype`` defaults to float16 when weightless (what a Jetson runs) and float32 otherwise
     (what onnxruntime's CPU kernels run). ``precision`` is the stored weight format the manifest
-    declares (orin_emu re-prices plain MatMul weights in it); see the module docstring for hooks.
+    declares (orin_emu re-prices plain MatMul weights in it). ``lm_head=False`` exports no
+    vocabulary head (``model`` then needs no ``lm_head``); see the module docstring for hooks.
     """
     cfg = arch if isinstance(arch, LlamaConfig | VLAConfig) else load_arch(arch)
     if precision not in PRECISIONS:
@@ -427,7 +429,7 @@ def export_segments(
     if cache_key is not None or not hooked:
         options = {"precision": precision, "weightless": weightless, "tokens": tok, "seed": seed,
                    "dtype": str(dtype), "variant": variant, "exit_layers": list(exit_layers),
-                   "cache_key": cache_key}  # fmt: skip
+                   "lm_head": lm_head, "cache_key": cache_key}  # fmt: skip
         key = _export_key(cfg, options)
         if _is_cached(out, key):
             return out / "manifest.json"
@@ -435,7 +437,7 @@ def export_segments(
         model = _build_model(cfg, weightless, dtype, seed)
     device = torch.device("meta") if weightless else torch.device("cpu")
     ctx = ExportContext(cfg, model, device, dtype, tok, weightless)
-    segments = vision_segments(ctx) + backbone_segments(ctx)
+    segments = vision_segments(ctx) + backbone_segments(ctx, lm_head)
     segments += extra_segments(ctx) if extra_segments else []
     entries = _entries(segments)
 

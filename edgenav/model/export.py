@@ -13,8 +13,8 @@ its own graph for the same reason. Weightless (openvla-7b, meta device): one dec
 stands for layers 1..32 and one exit-head template for every exit (LoRA/quantized layers are
 identical in structure, so template + layer list is exact for the emulator).
 
-The 32k-vocabulary lm_head that ARCH's exporter always emits is dropped from the export: the
-navigation LAM has none (see ``edgenav.model.lam``). manifest.json adds, beyond the orin_emu
+ARCH's 32k-vocabulary lm_head is not exported (``lm_head=False``): the navigation LAM has
+none (see ``edgenav.model.lam``). manifest.json adds, beyond the orin_emu
 format: a ``precision`` per segment (only decoder layers are quantized; vision, embed and heads
 are FP16), ``order`` (segment names of one full-depth step, exit heads where they sit) and
 ``lam`` (weights, adapters, exit policy, LoRA settings, inputs, total parameter count).
@@ -26,7 +26,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import numpy as np
 import onnx
 import torch
 from torch import nn
@@ -50,16 +49,6 @@ from edgenav.quant.onnx_ops import quantize_onnx_linears
 SCALES = ("nano", "openvla-7b")
 WEIGHTED_SCALES = ("nano",)  # small enough to hold real weights; the rest are weightless
 ONNX_SCHEME = {"fp16": None, "nf4": "nf4", "gptq4": "gptq4", "w8a8": "w8a8"}  # weights -> scheme
-
-
-class _ExportView(nn.Module):
-    """The attributes ARCH's exporter reads; lm_head is a 1-row stand-in, dropped afterwards."""
-
-    def __init__(self, lam: NavLAM):
-        super().__init__()
-        self.vision, self.projector, self.backbone = lam.vision, lam.projector, lam.backbone
-        w = lam.backbone.norm.weight
-        self.lm_head = nn.Linear(w.shape[0], 1, bias=False, device=w.device, dtype=w.dtype)
 
 
 class FinalHead(nn.Module):
@@ -103,7 +92,6 @@ def _decoder_rewrite(weights_kind: str, qweights: dict | None):
     scheme = ONNX_SCHEME[weights_kind]
 
     def post(model: onnx.ModelProto, seg: Segment) -> onnx.ModelProto:
-        _constants_as_tensors(model)
         if seg.role != "decoder" or scheme is None:
             return model
         if qweights is None:  # weightless: declared quantized tensors, no data
@@ -115,31 +103,6 @@ def _decoder_rewrite(weights_kind: str, qweights: dict | None):
         return quantize_onnx_linears(model, layer) if layer else model
 
     return post
-
-
-# Constant attribute -> (numpy dtype, scalar?) of the equivalent ``value`` tensor
-_CONSTANT_FORMS = {
-    "value_int": (np.int64, True),
-    "value_ints": (np.int64, False),
-    "value_float": (np.float32, True),
-    "value_floats": (np.float32, False),
-}
-
-
-def _constants_as_tensors(model: onnx.ModelProto) -> None:
-    """Rewrite Constant(value_ints=...) and friends as Constant(value=tensor), in place.
-
-    Same semantics; onnxruntime's symbolic shape inference (which orin_emu runs on graphs with
-    com.microsoft operators) only reads the ``value`` form.
-    """
-    for node in model.graph.node:
-        if node.op_type != "Constant" or node.attribute[0].name not in _CONSTANT_FORMS:
-            continue
-        dtype, scalar = _CONSTANT_FORMS[node.attribute[0].name]
-        value = np.asarray(onnx.helper.get_attribute_value(node.attribute[0]), dtype=dtype)
-        tensor = onnx.numpy_helper.from_array(value.reshape(()) if scalar else value)
-        del node.attribute[:]
-        node.attribute.append(onnx.helper.make_attribute("value", tensor))
 
 
 def _weightless_lam(scale: str, variant_name: str) -> NavLAM:
@@ -205,10 +168,11 @@ def export_variant(
         precision=spec.precision,
         weightless=weightless,
         tokens={"prompt": 2 + HISTORY},
-        model=_ExportView(flat),
+        model=flat,
         dtype=torch.float16 if weightless else torch.float32,
         variant=variant,
         exit_layers=lam.exit_layers,
+        lm_head=False,
         extra_segments=_head_segments(flat),
         post_process=_decoder_rewrite(spec.weights, qweights),
     )
@@ -217,17 +181,12 @@ def export_variant(
 
 
 def _finish_manifest(path: Path, lam: NavLAM, spec, merge: bool) -> None:
-    """Drop the lm_head stand-in; add per-segment precision, run order and variant details."""
+    """Add per-segment precision, run order and variant details."""
     manifest = json.loads(path.read_text())
-    kept = []
-    for seg in manifest["segments"]:
-        if seg["role"] == "lm_head":
-            (path.parent / seg["onnx"]).unlink(missing_ok=True)
-            continue
+    segments = manifest["segments"]
+    for seg in segments:
         seg.setdefault("precision", spec.precision if seg["role"] == "decoder" else "fp16")
-        kept.append(seg)
-    manifest["segments"] = kept
-    manifest["order"] = _run_order(kept)
+    manifest["order"] = _run_order(segments)
     lora = spec.adapters == "lora"
     manifest["lam"] = {
         "weights": spec.weights,
@@ -239,7 +198,7 @@ def _finish_manifest(path: Path, lam: NavLAM, spec, merge: bool) -> None:
             "prompt": f"BOS, goal, {HISTORY} previous actions",
         },  # fmt: skip
         "actions": ["STOP", "FORWARD", "LEFT", "RIGHT"],
-        "total_params": sum(s["params"] * max(1, len(s.get("layers", []))) for s in kept),
+        "total_params": sum(s["params"] * max(1, len(s.get("layers", []))) for s in segments),
     }
     _atomic_write(path, (json.dumps(manifest, indent=2) + "\n").encode())
 
