@@ -11,15 +11,16 @@ Location: ``$ORIN_EMU_CACHE`` if set, else ``~/.cache/orin_emu``.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
 import os
-import tempfile
 from functools import cache
 from pathlib import Path
 from typing import Any
 
+from orin_emu.atomic import atomic_write
 from orin_emu.ir import Kernel, TensorUse
 
 _SOURCES = ("ops.py", "onnx_trace.py", "lowering.py", "cache.py", "ir.py")
@@ -100,17 +101,10 @@ class DiskCache:
     def put(self, key: str, value: Any) -> None:
         """Write atomically; a read-only or full cache directory only costs the cache."""
         target = self.path(key)
-        try:
+        text = json.dumps({"key": key, "value": value})
+        with contextlib.suppress(OSError):
             target.parent.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=".tmp-", suffix=".json")
-        except OSError:
-            return
-        try:
-            with os.fdopen(fd, "w") as f:
-                json.dump({"key": key, "value": value}, f)
-            os.replace(tmp, target)
-        except OSError:
-            Path(tmp).unlink(missing_ok=True)
+            atomic_write(target, text, prefix=".tmp-", suffix=".json")
 
     def kernels(self, key: str) -> list[Kernel] | None:
         items = self.get(key)

@@ -15,15 +15,14 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
-import tempfile
 from collections.abc import Callable
 from dataclasses import replace
 from functools import cache
 from pathlib import Path
 from typing import Any
 
+from orin_emu.atomic import atomic_write
 from orin_emu.errors import EmuError
 from orin_emu.hardware import EFFICIENCY_PATH, GpuEfficiency, KernelTable, default_efficiency
 from orin_emu.ir import Kernel
@@ -438,11 +437,7 @@ def fit() -> dict[str, Any]:
 def write_fit(path: Path = EFFICIENCY_PATH) -> dict[str, Any]:
     """Refit and write atomically (temp file + os.replace)."""
     data = fit()
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(data, f, indent=2)
-        f.write("\n")
-    os.replace(tmp, path)
+    atomic_write(path, json.dumps(data, indent=2) + "\n")
     for clear in (clear_caches, default_efficiency.cache_clear, nx16_soak.cache_clear):
         clear()
     return data

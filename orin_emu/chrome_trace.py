@@ -8,11 +8,10 @@ Times are microseconds, as the Trace Event Format wants.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from collections.abc import Iterable
 from pathlib import Path
 
+from orin_emu.atomic import atomic_write
 from orin_emu.errors import EmuError
 
 THREADS = {"cpu": (1, "CPU inference thread"), "gpu": (2, "GPU stream")}
@@ -54,12 +53,9 @@ def write_trace(path: str | Path, records: Iterable[tuple], meta: dict | None = 
     path = Path(path)
     if path.is_dir():
         raise EmuError(f"--trace-out {path}: is a directory, expected a file path")
+    text = json.dumps(trace_events(records, meta))
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        return atomic_write(path, text)
     except OSError as err:
         raise EmuError(f"--trace-out {path}: cannot write: {err.strerror}") from None
-    with os.fdopen(fd, "w") as f:
-        json.dump(trace_events(records, meta), f)
-    os.replace(tmp, path)
-    return path

@@ -15,14 +15,13 @@ ONNX; ``edgenav calibrate --refresh-graphs`` re-exports them from the architectu
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from datetime import UTC, datetime
 from functools import cache
 from pathlib import Path
 
 import numpy as np
 
+from orin_emu.atomic import atomic_write
 from orin_emu.calibration import measured, register_point
 from orin_emu.profile import load_profile
 from orin_emu.runtime import FIT_FILE
@@ -106,11 +105,7 @@ def fit_runtime() -> dict:
 def write_runtime_fit(path: Path = FIT_PATH) -> dict:
     """Refit and write atomically; the runtime registry reads it at next import."""
     data = fit_runtime()
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".runtime_fit.", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(data, f, indent=2)
-        f.write("\n")
-    os.replace(tmp, path)
+    atomic_write(path, json.dumps(data, indent=2) + "\n")
     return data
 
 

@@ -23,7 +23,6 @@ import gzip
 import json
 import math
 import os
-import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -47,6 +46,7 @@ from edgenav.env.scene import (
     yaw_to_quaternion,
 )
 from edgenav.errors import EdgeNavError
+from orin_emu.atomic import atomic_write
 
 MIN_GEODESIC_M, MAX_GEODESIC_M = 1.0, 30.0
 GEO_EUCLID_RATIO = 1.05
@@ -172,14 +172,8 @@ def sample_episodes(
 
 def _write_json_gz(path: Path, obj: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as raw, gzip.GzipFile(fileobj=raw, mode="wb", mtime=0) as f:
-            f.write(json.dumps(obj, separators=(",", ":")).encode())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    data = json.dumps(obj, separators=(",", ":")).encode()
+    atomic_write(path, gzip.compress(data, mtime=0))
 
 
 def _scene_seed(seed: int, split: str, family: str, i: int) -> int:

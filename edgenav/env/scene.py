@@ -29,8 +29,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 import zipfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -39,6 +37,7 @@ import numpy as np
 from scipy import ndimage
 
 from edgenav.errors import EdgeNavError
+from orin_emu.atomic import atomic_path
 
 CELL_M = 0.05
 AGENT_RADIUS_M = 0.18
@@ -184,9 +183,7 @@ class Scene:
         """Write one compressed .npz atomically (temp file + os.replace)."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp.npz")
-        os.close(fd)
-        try:
+        with atomic_path(path, suffix=".tmp.npz") as tmp:  # numpy appends .npz if missing
             np.savez_compressed(
                 tmp,
                 header=np.array(json.dumps(self.header())),
@@ -196,10 +193,6 @@ class Scene:
                 seg_instance=self.seg_instance,
                 seg_y=self.seg_y,
             )
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
         return path
 
     @classmethod

@@ -8,8 +8,6 @@ PyAV); otherwise ask for .gif.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import imageio.v2 as imageio
@@ -20,6 +18,7 @@ from matplotlib.patches import Rectangle
 
 from edgenav.env.scene import Scene
 from edgenav.errors import EdgeNavError
+from orin_emu.atomic import atomic_path
 
 MAP_PX = 480  # height of the map panel in video frames and PNGs
 ROOM_COLOURS = {
@@ -111,17 +110,10 @@ def _paint(img: np.ndarray, px: np.ndarray, rgb: np.ndarray, radius: int) -> Non
 
 
 def _atomic_write(path: Path, write) -> Path:
-    """Write through a temp file in the same folder, then os.replace (never a half file)."""
-    path = Path(path)
+    """Run ``write(tmp)`` atomically; the temp name keeps the extension imageio infers from."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp" + path.suffix)
-    os.close(fd)
-    try:
+    with atomic_path(path, suffix=".tmp" + path.suffix) as tmp:
         write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     return path
 
 

@@ -31,7 +31,6 @@ import contextlib
 import hashlib
 import json
 import logging
-import os
 import tempfile
 import warnings
 from collections.abc import Callable
@@ -47,6 +46,7 @@ from edgenav.arch.config import ArchConfig, LlamaConfig, VLAConfig, load_arch, t
 from edgenav.arch.llama import LlamaBackbone, LlamaForCausalLM
 from edgenav.arch.vla import PrismaticVLA
 from edgenav.errors import EdgeNavError
+from orin_emu.atomic import atomic_write
 from orin_emu.lowering import PRECISIONS  # the stored weight formats orin_emu prices
 from orin_emu.onnx_trace import ACTIVATION_INPUTS_KEY, SEGMENT_KEY
 
@@ -183,19 +183,6 @@ def backbone_segments(ctx: ExportContext, lm_head: bool = True) -> list[Segment]
 
 
 # ----------------------------------------------------------------------------- export
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.chmod(tmp, 0o644)  # mkstemp makes files private; these are ordinary outputs
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
 
 
 def _dynamic_shapes(seg: Segment) -> tuple | None:
@@ -341,7 +328,7 @@ def _export_all(segments, out: Path, weightless: bool, post_process: PostProcess
         _tag(model, seg)
         if post_process is not None:
             model = post_process(model, seg)
-        _atomic_write(out / seg.file, model.SerializeToString())
+        atomic_write(out / seg.file, model.SerializeToString())
         exported.add(seg.file)
 
 
@@ -455,9 +442,9 @@ def export_segments(
         "tokens": tok,
         "segments": entries,
     }
-    _atomic_write(out / "manifest.json", (json.dumps(manifest, indent=2) + "\n").encode())
+    atomic_write(out / "manifest.json", (json.dumps(manifest, indent=2) + "\n").encode())
     if key is not None:
-        _atomic_write(out / KEY_FILE, key.encode())
+        atomic_write(out / KEY_FILE, key.encode())
     return out / "manifest.json"
 
 

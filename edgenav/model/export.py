@@ -33,7 +33,6 @@ from torch import nn
 from edgenav.arch.config import load_arch
 from edgenav.errors import EdgeNavError
 from edgenav.export import ExportContext, Segment, export_segments
-from edgenav.export.segments import _atomic_write
 from edgenav.model.lam import HISTORY, NavLAM, build_lam
 from edgenav.model.variants import (
     DECODER_LINEARS,
@@ -45,6 +44,7 @@ from edgenav.model.variants import (
 )
 from edgenav.quant import add_lora, dequantized_copy, merge_lora, quantized_weights
 from edgenav.quant.onnx_ops import quantize_onnx_linears
+from orin_emu.atomic import atomic_write
 
 SCALES = ("nano", "openvla-7b")
 WEIGHTED_SCALES = ("nano",)  # small enough to hold real weights; the rest are weightless
@@ -200,7 +200,7 @@ def _finish_manifest(path: Path, lam: NavLAM, spec, merge: bool) -> None:
         "actions": ["STOP", "FORWARD", "LEFT", "RIGHT"],
         "total_params": sum(s["params"] * max(1, len(s.get("layers", []))) for s in segments),
     }
-    _atomic_write(path, (json.dumps(manifest, indent=2) + "\n").encode())
+    atomic_write(path, (json.dumps(manifest, indent=2) + "\n").encode())
 
 
 def _run_order(segments: list[dict]) -> list[str]:

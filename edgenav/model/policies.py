@@ -16,8 +16,6 @@ evaluation), so both paths share one decision rule.
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,6 +25,7 @@ import torch
 
 from edgenav.errors import EdgeNavError
 from edgenav.model.exits import MAX_ENTROPY, entropy
+from orin_emu.atomic import atomic_write
 
 
 @dataclass
@@ -227,8 +226,4 @@ def write_depth_trace(path: str | Path, exit_layers: Sequence[int] | torch.Tenso
     if any(v < 1 for v in values):
         raise EdgeNavError(f"{path}: exit layers must be >= 1, got {min(values)}")
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    with os.fdopen(fd, "w") as f:
-        f.write("".join(f"{v}\n" for v in values))
-    os.replace(tmp, path)
-    return path
+    return atomic_write(path, "".join(f"{v}\n" for v in values))
