@@ -75,12 +75,13 @@ def test_double_quant_absmax_and_forward_exact():
 
 
 def test_cpu_repack_trap_is_caught():
-    """With bitsandbytes' AVX512-BF16 path on, an eval forward repacks the bytes in place."""
+    """With bitsandbytes' AVX512-BF16 path on, an eval forward repacks the bytes in place
+    (bitsandbytes >= 0.50 repacks whenever the module flag is set, whatever the CPU)."""
     model = quantize_model_nf4(toy(), targets=("q_proj",), cpu_repack=True)
     before = nf4_weight(model.q_proj)
     with torch.no_grad():
         model.q_proj(torch.randn(2, 128))
-    if bnbf.has_avx512bf16():
+    if getattr(model.q_proj.weight.quant_state, "packing_format_for_cpu", False):
         with pytest.raises(EdgeNavError, match="repacked"):
             nf4_weight(model.q_proj)
     else:

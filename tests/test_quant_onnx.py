@@ -91,7 +91,8 @@ def test_int8_qdq_and_matmulinteger_match_torch_module(static):
     else:
         assert ops.count("DynamicQuantizeLinear") == 8 and ops.count("MatMulInteger") == 8
     w = {t.name: t for t in graph.graph.initializer}["down_proj.weight.W"]
-    assert w.data_type == onnx.TensorProto.INT8 and list(w.dims) == [384, 128]
+    code = onnx.TensorProto.INT8 if static else onnx.TensorProto.UINT8  # dynamic: U8U8
+    assert w.data_type == code and list(w.dims) == [384, 128]
     out = run_ort(graph, {"x": x.numpy()})
     # Same integer codes up to rare one-step rounding ties: int8 tolerance, not float's.
     assert rel_err(out, ref) < 1e-3

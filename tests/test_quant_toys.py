@@ -5,9 +5,10 @@ import warnings
 
 import numpy as np
 import onnx
-import onnxruntime as ort
 import torch
 from torch import nn
+
+from edgenav.quant.onnx_ops import cpu_session
 
 
 class ToyBlock(nn.Module):
@@ -60,8 +61,7 @@ def toy_graph(*shape: int) -> onnx.ModelProto:
 
 
 def run_ort(model: onnx.ModelProto, feeds: dict) -> np.ndarray:
-    sess = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
-    return sess.run(None, feeds)[0]
+    return cpu_session(model).run(None, feeds)[0]
 
 
 def op_types(model: onnx.ModelProto) -> list[str]:

@@ -10,11 +10,11 @@ import json
 from pathlib import Path
 
 import numpy as np
-import onnxruntime as ort
 import torch
 
 from edgenav.errors import EdgeNavError
 from edgenav.model.lam import NavLAM
+from edgenav.quant.onnx_ops import cpu_session
 
 
 class OrtLAM:
@@ -23,15 +23,9 @@ class OrtLAM:
     def __init__(self, export_dir: str | Path):
         root = Path(export_dir)
         self.manifest = json.loads((root / "manifest.json").read_text())
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = 1
-        opts.log_severity_level = 3
-        self.sessions = {}
-        for seg in self.manifest["segments"]:
-            path = str(root / seg["onnx"])
-            self.sessions[seg["name"]] = ort.InferenceSession(
-                path, opts, providers=["CPUExecutionProvider"]
-            )
+        self.sessions = {
+            seg["name"]: cpu_session(str(root / seg["onnx"])) for seg in self.manifest["segments"]
+        }
         self.order = self.manifest["order"]
         self.roles = {s["name"]: s["role"] for s in self.manifest["segments"]}
 

@@ -7,7 +7,7 @@ it by the scheme's operators (registry `ONNX_SCHEMES`):
   nf4   -> com.microsoft.MatMulBnb4 (bitsandbytes bytes as they are, float absmax)
   gptq4 -> com.microsoft.MatMulNBits (bits 4, low nibble first, scales + packed zero points)
   w8a8  -> QuantizeLinear/DequantizeLinear around MatMul (static QDQ, the TensorRT form)
-  w8a8-dynamic -> DynamicQuantizeLinear + MatMulInteger (ORT's quantize_dynamic form)
+  w8a8-dynamic -> DynamicQuantizeLinear + MatMulInteger (ORT's quantize_dynamic form, U8U8)
 Weightless graphs get the same operators with the quantized tensors declared as graph inputs
 (shape + dtype, no data), matching how the weightless exporter declares float weights.
 LoRA adapters are not targets (their lora_A/lora_B MatMuls stay float, low rank).
@@ -174,12 +174,23 @@ def _qdq_nodes(a, y, names, n, k, attrs):
     ]
 
 
+U8_ZERO = 128  # the int8 codes shifted into uint8: same values, U8U8 integer matmul
+
+
 def _dyn_spec(n, k, dt, attrs):
-    return {"W": (np.dtype(np.int8), (k, n)), "w_scale": (np.dtype(np.float32), (n,))}
+    u8 = np.dtype(np.uint8)
+    return {"W": (u8, (k, n)), "w_zero": (u8, (n,)), "w_scale": (np.dtype(np.float32), (n,))}
 
 
 def _dyn_arrays(w, dt):
-    return {"W": np.ascontiguousarray(w.qweight.numpy().T), "w_scale": w.w_scale.numpy()}
+    """uint8 codes + zero point 128 (U8U8): onnxruntime's U8S8 kernels on x86 CPUs without VNNI
+    (AVX2 vpmaddubsw) saturate int16 pair sums, which its docs warn of; U8U8 is exact there."""
+    codes = w.qweight.numpy().T.astype(np.int16) + U8_ZERO
+    return {
+        "W": np.ascontiguousarray(codes.astype(np.uint8)),
+        "w_zero": np.full(w.shape[0], U8_ZERO, np.uint8),
+        "w_scale": w.w_scale.numpy(),
+    }
 
 
 def _dyn_nodes(a, y, names, n, k, attrs):
@@ -190,7 +201,9 @@ def _dyn_nodes(a, y, names, n, k, attrs):
     xq, xs, xz, acc = f"{y}_xq", f"{y}_xs", f"{y}_xz", f"{y}_acc"
     nodes = [
         helper.make_node("DynamicQuantizeLinear", [xf], [xq, xs, xz], name=f"{y}_DQL"),
-        helper.make_node("MatMulInteger", [xq, names["W"], xz], [acc], name=f"{y}_MMInt"),
+        helper.make_node(
+            "MatMulInteger", [xq, names["W"], xz, names["w_zero"]], [acc], name=f"{y}_MMInt"
+        ),
         helper.make_node("Cast", [acc], [f"{acc}_f"], name=f"{y}_CastAcc", to=f32),
         helper.make_node("Mul", [xs, names["w_scale"]], [f"{y}_s"], name=f"{y}_Scale"),
         helper.make_node("Mul", [f"{acc}_f", f"{y}_s"], [yf], name=f"{y}_Rescale"),
@@ -400,3 +413,18 @@ def map_folded_weights(
         if hit is not None:
             found[init.name] = hit
     return found
+
+
+def cpu_session(model: onnx.ModelProto | str, threads: int = 1):
+    """An onnxruntime CPU session that runs QDQ graphs as written (DequantizeLinear + float
+    MatMul: the int8 codes' exact products). ORT otherwise fuses QDQ into its U8S8/S8S8
+    kernels, which saturate int16 pair sums on x86 CPUs without VNNI (up to 30% error on AVX2);
+    the deployment target (TensorRT on Orin) runs the same QDQ graph in exact int8."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = threads
+    opts.log_severity_level = 3
+    opts.add_session_config_entry("session.disable_quant_qdq", "1")
+    source = model.SerializeToString() if isinstance(model, onnx.ModelProto) else str(model)
+    return ort.InferenceSession(source, opts, providers=["CPUExecutionProvider"])
