@@ -50,10 +50,21 @@ def primitives(turn_rad: float = TURN_RAD) -> list[tuple[int, ...]]:
 
 
 class GreedyGeodesicFollower:
-    """Oracle policy on one goal field: ``next_action(x, z, yaw) -> action``."""
+    """Oracle policy on one goal field: ``next_action(x, z, yaw) -> action``.
 
-    def __init__(self, scene: Scene, distance: np.ndarray, goal_radius: float = GOAL_RADIUS_M):
+    ``lattice`` (anything with ``origin_xz`` and ``cell_m``; default the scene) is the grid the
+    field lives on, so a field on a coarser lattice (the frontier expert's) works the same way.
+    """
+
+    def __init__(
+        self,
+        scene: Scene,
+        distance: np.ndarray,
+        goal_radius: float = GOAL_RADIUS_M,
+        lattice=None,
+    ):
         self.scene, self.distance, self.goal_radius = scene, distance, goal_radius
+        self.lattice = scene if lattice is None else lattice
         self.primitives = primitives()
         self.reset()
 
@@ -62,7 +73,7 @@ class GreedyGeodesicFollower:
         self._queue: list[int] = []
 
     def _geo(self, x: float, z: float) -> float:
-        return distance_at(self.distance, self.scene, x, z)
+        return distance_at(self.distance, self.lattice, x, z)
 
     def _score(self, prim: tuple[int, ...], x: float, z: float, yaw: float, before: float):
         for a in prim[:-1]:
@@ -84,6 +95,13 @@ class GreedyGeodesicFollower:
         before = self._geo(x, z)
         if before < self.goal_radius:
             return self._record(STOP)
+        return self.move_action(x, z, yaw, before)
+
+    def move_action(self, x: float, z: float, yaw: float, before: float | None = None) -> int:
+        """The first action of the best motion primitive (never STOP)."""
+        if self._queue:
+            return self._record(self._queue.pop(0))
+        before = self._geo(x, z) if before is None else before
         scores = [self._score(p, x, z, yaw, before) for p in self.primitives]
         best = self.primitives[int(np.argmax(scores))]  # first maximum, as a strict ">" scan
         if self._thrashing():

@@ -17,8 +17,10 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from edgenav.env.egomap import EgoMap, EgoMapConfig
 from edgenav.env.episodes import MAX_EPISODE_STEPS, Episode, EpisodeDataset, EpisodeSim
 from edgenav.env.expert import GreedyGeodesicFollower
+from edgenav.env.frontier import FrontierExpert
 from edgenav.env.render import CameraConfig, Geometry, Raycaster
 from edgenav.env.scene import ACTIONS, GOAL_CATEGORIES, STOP, wrap_angle
 from edgenav.errors import EdgeNavError
@@ -35,16 +37,63 @@ INFO_KEYS = {  # info key -> EpisodeSim measure uuid
 }
 
 
+class GeodesicExpert:
+    """habitat-sim's greedy geodesic follower on the episode's goal field (privileged)."""
+
+    needs_map = False
+
+    def __init__(self, env: ObjectNavEnv):
+        self.follower = GreedyGeodesicFollower(env.sim.scene, env.sim.field.distance)
+
+    def observe(self, env: ObjectNavEnv, obs: dict) -> None:
+        pass
+
+    def act(self, env: ObjectNavEnv) -> int:
+        return self.follower.next_action(*env.sim.position, env.sim.yaw)
+
+
+class MapFrontierExpert:
+    """The frontier expert (frontier.py) on the env's own egocentric map: sees what the agent
+    has seen, so the student can follow it."""
+
+    needs_map = True
+
+    def __init__(self, env: ObjectNavEnv):
+        ep = env.sim.episode
+        self.expert = FrontierExpert(env.dataset.grid(ep.scene_id), env.sim.field)
+
+    def observe(self, env: ObjectNavEnv, obs: dict) -> None:
+        self.expert.look(obs["semantic"], obs["depth"])
+
+    def act(self, env: ObjectNavEnv) -> int:
+        return self.expert.next_action(env.sim, env.egomap)
+
+
+EXPERTS = {"geodesic": GeodesicExpert, "frontier": MapFrontierExpert}
+
+
 @dataclass(frozen=True)
 class EnvConfig:
+    """``egomap``: add the agent's egocentric map (egomap.py) to the observations;
+    ``expert``: which ``EXPERTS`` entry ``expert_action`` asks."""
+
     camera: CameraConfig = field(default_factory=CameraConfig)
     max_episode_steps: int = MAX_EPISODE_STEPS
+    egomap: EgoMapConfig | None = None
+    expert: str = "geodesic"
+
+    def __post_init__(self) -> None:
+        if self.expert not in EXPERTS:
+            raise EdgeNavError(f"unknown expert {self.expert!r}; valid: {', '.join(EXPERTS)}")
 
 
-def observation_space(camera: CameraConfig) -> spaces.Dict:
-    """Habitat's ObjectNav sensor suite: keys, shapes and dtypes."""
+def observation_space(camera: CameraConfig, egomap: EgoMapConfig | None = None) -> spaces.Dict:
+    """Habitat's ObjectNav sensor suite: keys, shapes and dtypes (+ the egomap if configured)."""
     h, w = camera.height, camera.width
     hi_depth = 1.0 if camera.normalize_depth else camera.max_depth
+    extra = {}
+    if egomap is not None:
+        extra["egomap"] = spaces.Box(0, 255, (egomap.size, egomap.size, egomap.channels), np.uint8)
     return spaces.Dict(
         {
             "rgb": spaces.Box(0, 255, (h, w, 3), np.uint8),
@@ -53,6 +102,7 @@ def observation_space(camera: CameraConfig) -> spaces.Dict:
             "objectgoal": spaces.Box(0, len(GOAL_CATEGORIES) - 1, (1,), np.int64),
             "gps": spaces.Box(np.finfo(np.float32).min, np.finfo(np.float32).max, (2,), np.float32),
             "compass": spaces.Box(-np.pi, np.pi, (1,), np.float32),
+            **extra,
         }
     )
 
@@ -78,12 +128,14 @@ class ObjectNavEnv(gym.Env):
             raise EdgeNavError(f"render_mode {render_mode!r} not in {self.metadata}")
         self.config = config or EnvConfig()
         self.render_mode = render_mode
-        self.observation_space = observation_space(self.config.camera)
+        self.observation_space = observation_space(self.config.camera, self.config.egomap)
         self.action_space = spaces.Discrete(len(ACTIONS))
         self._by_id = {ep.episode_id: ep for ep in self.dataset.episodes}
         self._casters = {} if casters is None else casters
         self.sim: EpisodeSim | None = None
-        self._follower: GreedyGeodesicFollower | None = None
+        self._expert = None
+        needs_map = self.config.egomap is not None or EXPERTS[self.config.expert].needs_map
+        self.egomap = EgoMap(self.config.egomap, self.config.camera) if needs_map else None
         self._last_obs: dict | None = None
         self.reset_timers()
 
@@ -93,7 +145,9 @@ class ObjectNavEnv(gym.Env):
         ep = self._choose(options or {})
         scene = self.dataset.scene(ep.scene_id)
         self.sim = EpisodeSim(scene, self.dataset.goal_field(ep), ep, self.config.max_episode_steps)
-        self._follower = None
+        self._expert = None
+        if self.egomap is not None:
+            self.egomap.reset()
         self._start = (*self.sim.position, self.sim.yaw)
         obs = self._observe()
         self._dist = self.sim.metrics["distance_to_goal"]
@@ -151,6 +205,12 @@ class ObjectNavEnv(gym.Env):
         self._renders += 1
         obs["objectgoal"] = np.array([sim.episode.category], np.int64)
         obs["gps"], obs["compass"] = self._gps_compass(x, z, sim.yaw)
+        if self.egomap is not None:
+            self.egomap.update(obs)
+            if self.config.egomap is not None:
+                obs["egomap"] = self.egomap.crop()
+        if self._expert is not None:
+            self._expert.observe(self, obs)
         self._last_obs = obs
         return obs
 
@@ -171,19 +231,24 @@ class ObjectNavEnv(gym.Env):
         m = self.sim.metrics
         info = {k: float(m[uuid]) for k, uuid in INFO_KEYS.items()}
         info["collided"] = bool(self.sim.collided)
+        info["clearance"] = float(self.sim.scene.edge_clearance(*self.sim.position))
         info["episode_id"] = self.sim.episode.episode_id
         return info
 
     # ---- oracle and timing -----------------------------------------------------------------
     def expert_action(self) -> int:
-        """The greedy geodesic follower's action from the current state (OracleAgent)."""
+        """The configured expert's action from the current state (OracleAgent, DAgger labels).
+
+        The expert is built at its first call in an episode and then sees every observation;
+        a frontier expert first called mid-episode starts from the map built so far."""
         if self.sim is None:
             raise EdgeNavError("ObjectNavEnv.expert_action() called before reset()")
-        if self._follower is None:
-            self._follower = GreedyGeodesicFollower(self.sim.scene, self.sim.field.distance)
         if self.sim.done:
             return STOP
-        return self._follower.next_action(*self.sim.position, self.sim.yaw)
+        if self._expert is None:
+            self._expert = EXPERTS[self.config.expert](self)
+            self._expert.observe(self, self._last_obs)
+        return self._expert.act(self)
 
     def reset_timers(self) -> None:
         self._time_s = self._cpu_s = self._render_s = 0.0
