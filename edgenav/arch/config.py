@@ -32,6 +32,7 @@ HARMLESS_KEYS = frozenset(
 ROPE_TYPES = ("default", "linear", "llama3")
 VIT_ACTS = ("gelu", "gelu_pytorch_tanh")
 PROJECTOR_TYPES = ("linear", "gelu-mlp", "fused-gelu-mlp")
+POOL_MODES = ("mean", "concat")
 
 
 @dataclass(frozen=True)
@@ -109,6 +110,8 @@ class ViTConfig:
     register_tokens: int = 0  # DINOv2-reg: extra learned tokens, dropped from the output
     feature_layer: int = -1  # which block's output is used: 1-based, or -1 = last, -2 = ...
     qkv_bias: bool = True
+    pool_grid: int = 0  # >0: patch features merged to pool_grid x pool_grid tokens
+    pool_mode: str = "mean"  # "mean" (average) or "concat" (Qwen2-VL's patch merger)
     name: str = "vit"
 
     def __post_init__(self):
@@ -125,6 +128,12 @@ class ViTConfig:
             raise EdgeNavError(f"feature_layer={self.feature_layer} outside 1..{n} or -{n}..-1")
         if self.register_tokens < 0:
             raise EdgeNavError(f"register_tokens={self.register_tokens} must be >= 0")
+        side = self.image_size // self.patch_size
+        if self.pool_grid < 0 or (self.pool_grid and side % self.pool_grid):
+            raise EdgeNavError(
+                f"pool_grid={self.pool_grid} must be 0 or divide the {side}x{side} patch grid"
+            )
+        _check_choice("pool_mode", self.pool_mode, POOL_MODES)
 
     @property
     def used_layers(self) -> int:
@@ -135,6 +144,19 @@ class ViTConfig:
     @property
     def num_patches(self) -> int:
         return (self.image_size // self.patch_size) ** 2
+
+    @property
+    def num_tokens(self) -> int:
+        """Output tokens: the patches, or the merged grid (token merging keeps a small LLM's
+        sequence short: Uni-NaVid averages frame tokens, Qwen2-VL concatenates 2x2 patches)."""
+        return self.pool_grid**2 if self.pool_grid else self.num_patches
+
+    @property
+    def out_dim(self) -> int:
+        """Width of an output token: hidden, or hidden x patches merged when concatenating."""
+        if not self.pool_grid or self.pool_mode == "mean":
+            return self.hidden_size
+        return self.hidden_size * self.num_patches // self.pool_grid**2
 
     @property
     def num_prefix_tokens(self) -> int:
@@ -164,28 +186,46 @@ class ProjectorConfig:
 
 @dataclass(frozen=True)
 class VLAConfig:
-    """A Prismatic/OpenVLA model: vision encoder(s) -> projector -> Llama backbone -> lm_head."""
+    """A Prismatic/OpenVLA model: vision encoder(s) -> projector -> Llama backbone -> lm_head.
+
+    ``map_vision`` + ``map_projector`` (optional): a second image input (a navigation agent's
+    egocentric map) with its own encoder, whose tokens follow the frame's in the sequence.
+    """
 
     vision: tuple[ViTConfig, ...]
     projector: ProjectorConfig
     text: LlamaConfig
     n_action_bins: int = 256
+    map_vision: ViTConfig | None = None
+    map_projector: ProjectorConfig | None = None
     name: str = "custom-vla"
 
     def __post_init__(self):
         if not self.vision:
             raise EdgeNavError("vision_configs: at least one vision encoder is required")
-        if len({v.num_patches for v in self.vision}) != 1:
-            raise EdgeNavError("vision_configs: encoders must produce the same number of patches")
-        width = sum(v.hidden_size for v in self.vision)
-        if self.projector.input_dim != width:
-            raise EdgeNavError(f"projector input_dim={self.projector.input_dim} != {width}")
-        if self.projector.output_dim != self.text.hidden_size:
-            raise EdgeNavError("projector output_dim must equal text_config.hidden_size")
+        if len({v.num_tokens for v in self.vision}) != 1:
+            raise EdgeNavError("vision_configs: encoders must produce the same number of tokens")
+        _check_projector("projector", self.projector, sum(v.out_dim for v in self.vision),
+                         self.text.hidden_size)  # fmt: skip
+        if (self.map_vision is None) != (self.map_projector is None):
+            raise EdgeNavError("map_vision_config and map_projector_config come together")
+        if self.map_vision is not None:
+            _check_projector("map_projector", self.map_projector, self.map_vision.out_dim,
+                             self.text.hidden_size)  # fmt: skip
 
     @property
     def num_patches(self) -> int:
-        return self.vision[0].num_patches
+        """Frame tokens per encoder (after any pooling)."""
+        return self.vision[0].num_tokens
+
+    @property
+    def map_tokens(self) -> int:
+        return 0 if self.map_vision is None else self.map_vision.num_tokens
+
+    @property
+    def vision_tokens(self) -> int:
+        """Tokens the vision segment hands the backbone: the frame's, then the map's."""
+        return self.num_patches + self.map_tokens
 
     @property
     def image_size(self) -> int:
@@ -196,6 +236,13 @@ ArchConfig = LlamaConfig | VLAConfig
 
 
 # ----------------------------------------------------------------------------- validation
+
+
+def _check_projector(name: str, proj: ProjectorConfig, width: int, hidden: int) -> None:
+    if proj.input_dim != width:
+        raise EdgeNavError(f"{name} input_dim={proj.input_dim} != encoder width {width}")
+    if proj.output_dim != hidden:
+        raise EdgeNavError(f"{name} output_dim must equal text_config.hidden_size ({hidden})")
 
 
 def _check_positive(cfg: Any, names: tuple[str, ...]) -> None:
@@ -249,6 +296,7 @@ def _build(cls: type, raw: dict, where: str, nested: dict | None = None) -> Any:
 # Keys read by the loaders below rather than mapped onto a field of the same name.
 _CONSUMED = frozenset(
     {"rope_parameters", "text_config", "vision_configs", "projector_config", "arch_specifier",
+     "map_vision_config", "map_projector_config",
      "vision_backbone_id", "llm_backbone_id", "use_fused_vision_backbone", "image_sizes",
      "timm_model_ids", "timm_override_act_layers", "image_resize_strategy", "llm_max_length",
      "pad_to_multiple_of", "norm_stats", "output_projector_states"}
@@ -291,6 +339,12 @@ def vla_from_dict(raw: dict, where: str, name: str = "custom-vla") -> VLAConfig:
     projector = _build(ProjectorConfig, raw["projector_config"], f"{where}: projector_config")
     text = llama_from_dict(raw["text_config"], f"{where}: text_config", f"{name}-llm")
     nested = {"vision": vision, "projector": projector, "text": text}
+    if "map_vision_config" in raw:
+        nested["map_vision"] = _build(ViTConfig, raw["map_vision_config"],
+                                      f"{where}: map_vision_config")  # fmt: skip
+    if "map_projector_config" in raw:
+        nested["map_projector"] = _build(ProjectorConfig, raw["map_projector_config"],
+                                         f"{where}: map_projector_config")  # fmt: skip
     return _build(VLAConfig, {"name": name, **raw}, where, nested)
 
 

@@ -81,7 +81,8 @@ class PatchEmbed(nn.Module):
 
 
 class ViTEncoder(nn.Module):
-    """pixels [B, C, H, W] -> patch features [B, num_patches, hidden] of ``cfg.feature_layer``.
+    """pixels [B, C, H, W] -> patch features [B, num_tokens, hidden] of ``cfg.feature_layer``
+    (``num_patches``, or the ``pool_grid`` x ``pool_grid`` average-pooled grid).
 
     The position embedding covers the patches only and prefix tokens (CLS, registers) are
     appended after it, as in timm's ``no_embed_class`` DINOv2-reg and SigLIP (no CLS); prefix
@@ -108,4 +109,17 @@ class ViTEncoder(nn.Module):
         x = torch.cat([*prefix, x], dim=1)
         for block in self.blocks:
             x = block(x)
-        return x[:, self.config.num_prefix_tokens :]
+        return self._pool(x[:, self.config.num_prefix_tokens :])
+
+    def _pool(self, x: Tensor) -> Tensor:
+        """Merge the square patch grid to ``pool_grid`` x ``pool_grid`` tokens: the mean of
+        each k x k block, or its k*k features concatenated (Qwen2-VL's patch merger)."""
+        g = self.config.pool_grid
+        if not g:
+            return x
+        b, n, d = x.shape
+        k = int(round(n**0.5)) // g
+        x = x.reshape(b, g, k, g, k, d)
+        if self.config.pool_mode == "mean":
+            return x.mean(dim=(2, 4)).reshape(b, g * g, d)
+        return x.permute(0, 1, 3, 2, 4, 5).reshape(b, g * g, k * k * d)

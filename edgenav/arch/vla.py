@@ -1,6 +1,8 @@
 """Prismatic / OpenVLA: vision encoder(s) -> projector -> Llama backbone -> lm_head.
 
-The token sequence is [vision tokens; prompt tokens]. (OpenVLA puts the BOS token before the
+The token sequence is [vision tokens; map tokens; prompt tokens] (map tokens only when the
+config has a map tower: a second image, e.g. a navigation agent's egocentric map, with its own
+encoder and projector). (OpenVLA puts the BOS token before the
 patches; the compute is the same, only the position of one token differs.) Each encoder gets the
 same pixels here; per-tower normalisation (OpenVLA feeds two differently normalised copies) is
 host-side preprocessing, not part of the graph.
@@ -48,18 +50,25 @@ class PrismaticVLA(nn.Module):
         self.config = cfg
         self.vision = nn.ModuleList(ViTEncoder(v) for v in cfg.vision)
         self.projector = Projector(cfg.projector)
+        if cfg.map_vision is not None:
+            self.map_vision = ViTEncoder(cfg.map_vision)
+            self.map_projector = Projector(cfg.map_projector)
         self.backbone = LlamaBackbone(cfg.text)
         self.lm_head = nn.Linear(cfg.text.hidden_size, cfg.text.vocab_size, bias=False)
         if cfg.text.tie_word_embeddings:
             self.lm_head.weight = self.backbone.embed_tokens.weight
 
-    def vision_tokens(self, pixels: Tensor) -> Tensor:
-        """pixels [B, C, H, W] -> projected patch tokens [B, num_patches, hidden]."""
-        return self.projector(torch.cat([enc(pixels) for enc in self.vision], dim=-1))
+    def vision_tokens(self, pixels: Tensor, egomap: Tensor | None = None) -> Tensor:
+        """pixels [B, C, H, W] (+ map [B, C', H', W']) -> tokens [B, vision_tokens, hidden]."""
+        tokens = self.projector(torch.cat([enc(pixels) for enc in self.vision], dim=-1))
+        if self.config.map_vision is None:
+            return tokens
+        return torch.cat([tokens, self.map_projector(self.map_vision(egomap))], dim=1)
 
-    def embed(self, pixels: Tensor, input_ids: Tensor) -> Tensor:
-        """The backbone's input sequence [vision tokens; prompt tokens]."""
-        return torch.cat([self.vision_tokens(pixels), self.backbone.embed_tokens(input_ids)], 1)
+    def embed(self, pixels: Tensor, input_ids: Tensor, egomap: Tensor | None = None) -> Tensor:
+        """The backbone's input sequence [vision tokens; map tokens; prompt tokens]."""
+        vision = self.vision_tokens(pixels, egomap)
+        return torch.cat([vision, self.backbone.embed_tokens(input_ids)], 1)
 
     def forward(
         self, pixels: Tensor, input_ids: Tensor, cache: KVCache | None = None

@@ -122,14 +122,17 @@ PostProcess = Callable[[onnx.ModelProto, Segment], onnx.ModelProto]
 
 
 class VisionSegment(nn.Module):
-    """The VLA's encoders + projector only (so the graph holds no backbone weights)."""
+    """The VLA's encoders + projector(s) only (so the graph holds no backbone weights)."""
 
     def __init__(self, vla: PrismaticVLA):
         super().__init__()
+        self.config = vla.config
         self.vision, self.projector = vla.vision, vla.projector
+        if vla.config.map_vision is not None:
+            self.map_vision, self.map_projector = vla.map_vision, vla.map_projector
 
-    def forward(self, pixels: Tensor) -> Tensor:
-        return PrismaticVLA.vision_tokens(self, pixels)  # uses only .vision and .projector
+    def forward(self, pixels: Tensor, egomap: Tensor | None = None) -> Tensor:
+        return PrismaticVLA.vision_tokens(self, pixels, egomap)  # reads only these modules
 
 
 class LMHeadSegment(nn.Module):
@@ -146,10 +149,11 @@ class LMHeadSegment(nn.Module):
 def vision_segments(ctx: ExportContext) -> list[Segment]:
     if not isinstance(ctx.config, VLAConfig):
         return []
-    v = ctx.config.vision[0]
-    pixels = ctx.tensor(1, v.num_channels, v.image_size, v.image_size)
-    return [Segment("vision", "vision", VisionSegment(ctx.model), {"pixels": pixels},
-                    ("vision_tokens",))]  # fmt: skip
+    v, m = ctx.config.vision[0], ctx.config.map_vision
+    inputs = {"pixels": ctx.tensor(1, v.num_channels, v.image_size, v.image_size)}
+    if m is not None:
+        inputs["egomap"] = ctx.tensor(1, m.num_channels, m.image_size, m.image_size)
+    return [Segment("vision", "vision", VisionSegment(ctx.model), inputs, ("vision_tokens",))]
 
 
 def backbone_segments(ctx: ExportContext, lm_head: bool = True) -> list[Segment]:
@@ -365,7 +369,7 @@ def _build_model(cfg: ArchConfig, weightless: bool, dtype: torch.dtype, seed: in
 
 def _tokens(cfg: ArchConfig, tokens: dict | None) -> dict[str, int]:
     kind = "vla" if isinstance(cfg, VLAConfig) else "llm"
-    out = {"vision": cfg.num_patches} if kind == "vla" else {}
+    out = {"vision": cfg.vision_tokens} if kind == "vla" else {}
     out["prompt"] = DEFAULT_PROMPT[kind]
     for name, n in (tokens or {}).items():
         if not isinstance(n, int) or isinstance(n, bool) or not 1 <= n <= 1_000_000:
