@@ -23,6 +23,8 @@ COMMANDS: dict[str, str] = {
     "calibrate": "calibrate",
     "env": "env",
     "export": "export",
+    "train": "train",
+    "eval": "eval",
 }
 
 

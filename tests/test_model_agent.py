@@ -9,6 +9,7 @@ from edgenav.env.episodes import EpisodeDataset, generate_dataset
 from edgenav.env.gym_env import EnvConfig, ObjectNavEnv
 from edgenav.env.vector import make_vector_env
 from edgenav.model.agent import LAMAgent, expert_observations
+from edgenav.model.evaluate import env_config
 from edgenav.model.lam import HISTORY, build_lam
 from edgenav.model.policies import make_policy
 from edgenav.model.variants import build_variant, calibration_batches
@@ -32,23 +33,24 @@ def lam():
 def test_agent_plays_an_episode_and_writes_a_depth_trace(dataset, lam, tmp_path):
     agent = LAMAgent(lam, make_policy("dee", tau=1.2))
     assert isinstance(agent, Agent)
-    env = ObjectNavEnv(dataset, EnvConfig(max_episode_steps=12))  # an untrained agent wanders
+    env = ObjectNavEnv(dataset, env_config())  # the LAM's env: Habitat sensors + egomap
     info = run_episode(agent, env, seed=0)
     assert len(agent.exit_layers) == info["steps"] >= 1
-    assert set(agent.exit_layers) <= {6, 12, 18, 32}
+    assert set(agent.exit_layers) <= {6, 12, 18, 24}
     trace = agent.write_depth_trace(tmp_path / "depth.txt")
-    assert read_depth_trace(trace, 32).tolist() == agent.exit_layers  # what emulate reads
+    assert read_depth_trace(trace, 24).tolist() == agent.exit_layers  # what emulate reads
 
 
 def test_vector_env_batch_keeps_per_env_history(dataset, lam):
-    envs = make_vector_env(dataset, 3)
+    envs = make_vector_env(dataset, 3, env_config())
     obs, _ = envs.reset(seed=0)
     agent = LAMAgent(lam, make_policy("none"), num_envs=3)
     taken = []
     for _ in range(2):
-        step = agent.act_batch(obs)
-        taken.append(step.action.numpy())
-        obs, *_ = envs.step(step.action.numpy())
+        actions, extras = agent.act_batch(obs)
+        assert extras["entropy"].shape == (3, 4) and extras["exit_layer"].tolist() == [24] * 3
+        taken.append(actions)
+        obs, *_ = envs.step(actions)
     assert agent.history.shape == (3, HISTORY)
     assert np.array_equal(agent.history[:, -2:], np.stack(taken, 1))
     assert (agent.history[:, :2] == -1).all()
@@ -57,7 +59,7 @@ def test_vector_env_batch_keeps_per_env_history(dataset, lam):
 
 
 def test_expert_frames_calibrate_int8(dataset):
-    obs, actions = expert_observations(ObjectNavEnv(dataset), steps=8, seed=1)
+    obs, actions = expert_observations(ObjectNavEnv(dataset, env_config()), steps=8, seed=1)
     assert obs["rgb"].shape == (8, 120, 160, 3) and obs["prev_actions"].shape == (8, HISTORY)
     assert set(actions.tolist()) <= {0, 1, 2, 3}
     assert obs["prev_actions"][1, -1] == actions[0] or obs["prev_actions"][1, -1] == -1

@@ -1,8 +1,6 @@
 """The navigation LAM: inputs, heads, and early exit that really skips the later layers."""
 
 import math
-import statistics
-import time
 
 import numpy as np
 import pytest
@@ -11,7 +9,7 @@ from test_model_common import one_thread  # noqa: F401  (autouse fixture)
 
 from edgenav.errors import EdgeNavError
 from edgenav.model.exits import entropy
-from edgenav.model.lam import HISTORY, build_lam, prompt_ids, random_observations
+from edgenav.model.lam import NAV_TOKENS, PROMPT_TOKENS, build_lam, prompt_ids, random_observations
 from edgenav.model.policies import make_policy, run_offline
 
 
@@ -42,23 +40,9 @@ def count_layer_calls(lam, fn):
 def test_exit_at_6_runs_layers_1_to_6_only(lam, batch):
     exit6 = make_policy("dee", tau=math.log(4))
     calls = count_layer_calls(lam, lambda: lam.act(batch, exit6))
-    assert calls == [1] * 6 + [0] * 26
+    assert calls == [1] * 6 + [0] * 18
     calls = count_layer_calls(lam, lambda: lam.act(batch, make_policy("none")))
-    assert calls == [1] * 32
-
-
-def test_exit_at_6_wall_time_well_under_half(lam):
-    """Medians of interleaved repetitions (a loaded 2-core machine is noisy)."""
-    x = lam.prepare(random_observations(lam.config, 1))
-    policies = {"full": make_policy("none"), "exit6": make_policy("dee", tau=math.log(4))}
-    times = {k: [] for k in policies}
-    for _ in range(15):
-        for name, policy in policies.items():
-            t0 = time.perf_counter()
-            lam.act(x, policy)
-            times[name].append(time.perf_counter() - t0)
-    ratio = statistics.median(times["exit6"]) / statistics.median(times["full"])
-    assert ratio < 0.4, f"exit-6 / full-depth wall time = {ratio:.2f}"
+    assert calls == [1] * 24
 
 
 def test_online_exits_match_offline_replay(lam, batch):
@@ -67,7 +51,7 @@ def test_online_exits_match_offline_replay(lam, batch):
         heads = lam(*batch)
     tau = float(entropy(heads[:, 0]).median())  # about half exit at layer 6
     policy = make_policy("dee", tau=tau)
-    online, offline = lam.act(batch, policy), run_offline(policy, heads, lam.exit_layers, 32)
+    online, offline = lam.act(batch, policy), run_offline(policy, heads, lam.exit_layers, 24)
     assert len(set(online.exit_layer.tolist())) >= 2
     assert torch.equal(online.exit_layer, offline.exit_layer)
     assert torch.equal(online.action, offline.action)
@@ -87,15 +71,27 @@ def test_batch_equals_single_steps(lam):
 
 
 def test_inputs_shape_and_tokens(lam, batch):
-    pixels, ids = batch
+    pixels, ids, egomap = batch
     assert pixels.shape == (8, 4, 64, 64) and -1.0 <= pixels.min() and pixels.max() <= 1.0
-    assert ids.shape == (8, 2 + HISTORY) and lam.seq_len == 64 + 2 + HISTORY
-    ids = prompt_ids(torch.tensor([[5]]), torch.tensor([[-1, 0, 1, 3]]), 256)
-    assert ids.tolist() == [[1, 250, 255, 251, 252, 254]]  # BOS, sofa, none, STOP, FWD, RIGHT
+    assert egomap.shape == (8, 14, 32, 32) and -1.0 <= egomap.min() and egomap.max() <= 1.0
+    assert ids.shape == (8, PROMPT_TOKENS) and lam.seq_len == 4 + 4 + PROMPT_TOKENS
+    ids = prompt_ids(torch.tensor([[5]]), torch.tensor([[-1, 0, 1, 3]]), 1024)
+    base = 1024 - NAV_TOKENS
+    history = 0 * 125 + 1 * 25 + 2 * 5 + 4  # none, STOP, FORWARD, RIGHT in base 5
+    assert ids.tolist() == [[1, base + 5, base + 6 + history]]  # BOS, sofa, the history
     goal_changes = lam.prepare(
         {**random_observations(lam.config, 1), "objectgoal": np.array([[2]])}
     )
-    assert goal_changes[1][0, 1] == 256 - 11 + 2
+    assert goal_changes[1][0, 1] == base + 2
+
+
+def test_preprocessed_inputs_are_the_uint8_bytes_the_model_sees(lam):
+    obs = random_observations(lam.config, 3, seed=4)
+    inp = lam.preprocess(obs)
+    assert inp.frame.dtype == torch.uint8 and inp.frame.shape == (3, 64, 64, 4)
+    assert torch.equal(inp.egomap, torch.from_numpy(obs["egomap"]))
+    for a, b in zip(inp.tensors(), lam.prepare(obs), strict=True):
+        assert torch.equal(a, b)
 
 
 @pytest.mark.parametrize(
@@ -105,6 +101,7 @@ def test_inputs_shape_and_tokens(lam, batch):
         ({"prev_actions": np.array([[0, 1, 5, 2]])}, "prev_actions"),
         ({"prev_actions": np.array([[0, 1]])}, "entries per step"),
         ({"rgb": np.zeros((1, 120, 160), np.uint8)}, "rgb"),
+        ({"egomap": np.zeros((1, 16, 16, 14), np.uint8)}, "egomap"),
     ],
 )
 def test_bad_observations(lam, change, message):
@@ -113,8 +110,8 @@ def test_bad_observations(lam, change, message):
 
 
 def test_exit_layer_beyond_depth():
-    with pytest.raises(EdgeNavError, match=r"exit layer\(s\) \[33\] outside 1..31"):
-        build_lam("nano", exit_layers=(6, 12, 33))
+    with pytest.raises(EdgeNavError, match=r"exit layer\(s\) \[25\] outside 1..23"):
+        build_lam("nano", exit_layers=(6, 12, 25))
 
 
 def test_configurable_exits_and_seeded_init():

@@ -45,14 +45,14 @@ def test_qlora_variant_is_nf4_with_paper_lora(calib):
     qs = base.weight.quant_state
     assert (qs.quant_type, qs.blocksize, qs.nested) == ("nf4", 64, True)
     lora = lora_layers(lam)
-    assert len(lora) == 64 and {n.rsplit(".", 1)[-1] for n, _ in lora} == {"q_proj", "v_proj"}
+    assert len(lora) == 48 and {n.rsplit(".", 1)[-1] for n, _ in lora} == {"q_proj", "v_proj"}
     assert lora[0][1].r["default"] == 64 and lora[0][1].scaling["default"] == 16 / 64
     trainable = {n for n, p in lam.named_parameters() if p.requires_grad}
     assert all("lora_" in n or n.startswith(("exits.", "final_head.")) for n in trainable)
     assert any("lora_A" in n for n in trainable) and "final_head.fc2.weight" in trainable
     assert type(lam.vision[0].blocks[0].attn.qkv) is torch.nn.Linear  # vision stays float
     out = lam.act(lam.prepare(random_observations(lam.config, 4)), variant_policy(lam))
-    assert (out.exit_layer == 32).all()
+    assert (out.exit_layer == 24).all()
 
 
 def test_fp16_variants_hold_fp16_values_and_policies(calib):
@@ -75,7 +75,7 @@ def test_deer_vla_is_int8_with_calibrated_static_exits(calib):
     assert isinstance(policy, StaticExit) and policy.thresholds[-1] == math.inf
     x = calib[0]
     depth = lam.act(x, policy).exit_layer.float().mean()
-    assert depth <= 0.6 * 32  # the budget holds on the calibration data
+    assert depth <= 0.6 * 24  # the budget holds on the calibration data
 
 
 def test_checkpoint_round_trip_and_mismatch(tmp_path):
@@ -93,10 +93,10 @@ def test_checkpoint_round_trip_and_mismatch(tmp_path):
     with pytest.raises(EdgeNavError, match=r"has 5 key\(s\) the config does not, first 'exits.2"):
         load_checkpoint(other, path)
     state = {k: v.clone() for k, v in a.state_dict().items()}
-    state["backbone.layers.3.mlp.up_proj.weight"] = torch.zeros(10, 128)
+    state["backbone.layers.3.mlp.up_proj.weight"] = torch.zeros(10, 64)
     save_file(state, tmp_path / "bad.safetensors")
-    shape_msg = r"'backbone.layers.3.mlp.up_proj.weight' has shape \[10, 128\], the config needs"
-    with pytest.raises(EdgeNavError, match=shape_msg + r" \[384, 128\]"):
+    shape_msg = r"'backbone.layers.3.mlp.up_proj.weight' has shape \[10, 64\], the config needs"
+    with pytest.raises(EdgeNavError, match=shape_msg + r" \[192, 64\]"):
         load_checkpoint(b, tmp_path / "bad.safetensors")
     del state["backbone.norm.weight"]
     save_file(state, tmp_path / "short.safetensors")
@@ -121,12 +121,12 @@ def test_qlora_training_steps_move_adapters_and_heads_only(calib):
     }
     trainable = [p for p in lam.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(trainable, lr=3e-3)
-    pixels, ids = calib[0]
+    pixels, ids, egomap = calib[0]
     targets = torch.tensor([1, 1, 2, 3, 1, 0, 2, 1])
     alphas = exit_weights(lam.exit_layers, lam.num_layers)
     losses = []
     for _ in range(6):
-        logits = lam(pixels, ids)
+        logits = lam(pixels, ids, egomap)
         loss = multi_exit_loss(logits[:, -1], logits[:, :-1].unbind(1), targets, alphas)
         opt.zero_grad()
         loss.backward()

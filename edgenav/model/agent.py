@@ -8,40 +8,46 @@ its depth trace (one layer per line) for ``edgenav emulate --depth-trace``.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 import numpy as np
 
 from edgenav.model.lam import HISTORY, NavLAM
-from edgenav.model.policies import ExitPolicy, PolicyStep, write_depth_trace
+from edgenav.model.policies import ExitPolicy, write_depth_trace
 
 
 class LAMAgent:
+    """``act_batch(obs, slots)`` is the ``runner.BatchAgent`` interface (slots = which envs the
+    stacked observations come from; all of them by default). Observations that carry
+    ``prev_actions`` (the runner's, the actions really executed) are used as they are;
+    otherwise the agent keeps each slot's history of its own actions."""
+
     def __init__(self, lam: NavLAM, policy: ExitPolicy, num_envs: int = 1):
         self.lam, self.policy = lam, policy
         self.history = np.full((num_envs, HISTORY), -1, dtype=np.int64)  # -1 = no action yet
         self.exit_layers: list[int] = []
-        self.entropies: list[np.ndarray] = []
 
-    def reset(self, rows: Iterable[int] | None = None) -> None:
-        """Forget the history of ``rows`` (all envs by default): a new episode starts there."""
-        self.history[slice(None) if rows is None else list(rows)] = -1
+    def reset(self, slots: Iterable[int] | None = None) -> None:
+        """Forget the history of ``slots`` (all envs by default): a new episode starts there."""
+        self.history[slice(None) if slots is None else list(slots)] = -1
 
-    def act_batch(self, observations: dict) -> PolicyStep:
-        obs = {**observations, "prev_actions": self.history}
+    def act_batch(self, observations: dict, slots: Sequence[int] | None = None):
+        """(actions [n], {"exit_layer": [n], "entropy": [n, K + 1]}) for the given slots."""
+        rows = np.arange(len(self.history)) if slots is None else np.asarray(slots)
+        obs = dict(observations)
+        obs.setdefault("prev_actions", self.history[rows])
         step = self.lam.act(obs, self.policy)
         actions = step.action.numpy()
-        self.history = np.concatenate([self.history[:, 1:], actions[:, None]], axis=1)
+        self.history[rows] = np.concatenate([self.history[rows, 1:], actions[:, None]], axis=1)
         self.exit_layers += step.exit_layer.tolist()
-        self.entropies.append(step.entropies.numpy())
-        return step
+        return actions, {"exit_layer": step.exit_layer.numpy(), "entropy": step.entropies.numpy()}
 
     def act(self, observations: dict) -> dict:
-        """One env, unbatched Habitat observations."""
+        """One env, unbatched Habitat observations (habitat's Agent protocol)."""
         batched = {k: np.asarray(v)[None] for k, v in observations.items()}
-        step = self.act_batch(batched)
-        return {"action": int(step.action[0]), "exit_layer": int(step.exit_layer[0])}
+        actions, extras = self.act_batch(batched, [0])
+        return {"action": int(actions[0]), "exit_layer": int(extras["exit_layer"][0])}
 
     def write_depth_trace(self, path: str | Path) -> Path:
         return write_depth_trace(path, self.exit_layers)
@@ -57,8 +63,8 @@ def expert_observations(env, steps: int, seed: int = 0) -> tuple[dict, np.ndarra
     history = [-1] * HISTORY
     rows, actions = [], []
     for _ in range(steps):
-        rows.append({"rgb": obs["rgb"], "depth": obs["depth"], "objectgoal": obs["objectgoal"],
-                     "prev_actions": np.array(history, dtype=np.int64)})  # fmt: skip
+        keys = [k for k in ("rgb", "depth", "egomap", "objectgoal") if k in obs]
+        rows.append({**{k: obs[k] for k in keys}, "prev_actions": np.array(history, np.int64)})
         action = int(env.unwrapped.expert_action())
         actions.append(action)
         obs, _, terminated, truncated, _ = env.step(action)

@@ -75,11 +75,13 @@ def multi_exit_loss(
     exit_logits: Sequence[torch.Tensor],
     targets: torch.Tensor,
     alphas: Sequence[float],
+    class_weight: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """L_final + sum_k alpha_k L_exit,k with cross-entropy on expert actions."""
+    """L_final + sum_k alpha_k L_exit,k with cross-entropy on expert actions (optionally
+    class-weighted, e.g. to keep the rare STOP from being drowned by FORWARD)."""
     if len(alphas) != len(exit_logits):
         raise EdgeNavError(f"{len(alphas)} exit weights for {len(exit_logits)} exit heads")
-    loss = F.cross_entropy(final_logits, targets)
+    loss = F.cross_entropy(final_logits, targets, weight=class_weight)
     for alpha, logits in zip(alphas, exit_logits, strict=True):
-        loss = loss + alpha * F.cross_entropy(logits, targets)
+        loss = loss + alpha * F.cross_entropy(logits, targets, weight=class_weight)
     return loss

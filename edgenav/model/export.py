@@ -30,10 +30,9 @@ import onnx
 import torch
 from torch import nn
 
-from edgenav.arch.config import load_arch
 from edgenav.errors import EdgeNavError
 from edgenav.export import ExportContext, Segment, export_segments
-from edgenav.model.lam import HISTORY, NavLAM, build_lam
+from edgenav.model.lam import HISTORY, PROMPT_TOKENS, NavLAM, build_lam
 from edgenav.model.variants import (
     DECODER_LINEARS,
     LORA,
@@ -163,11 +162,11 @@ def export_variant(
     weightless = qweights is None
     out = Path(out_dir)
     manifest_path = export_segments(
-        load_arch(scale),
+        lam.config,  # the LAM's architecture: the scale's config + its map tower
         out,
         precision=spec.precision,
         weightless=weightless,
-        tokens={"prompt": 2 + HISTORY},
+        tokens={"prompt": PROMPT_TOKENS},
         model=flat,
         dtype=torch.float16 if weightless else torch.float32,
         variant=variant,
@@ -195,7 +194,8 @@ def _finish_manifest(path: Path, lam: NavLAM, spec, merge: bool) -> None:
         "lora": {**LORA, "targets": list(LORA["targets"]), "merged": merge} if lora else None,
         "inputs": {
             "frame": "RGB-D/RGB resized to the ViT input",
-            "prompt": f"BOS, goal, {HISTORY} previous actions",
+            "egomap": "egocentric map (explored/obstacle/visited/colour/height, two scales)",
+            "prompt": f"BOS, goal, one token for the {HISTORY} previous actions",
         },  # fmt: skip
         "actions": ["STOP", "FORWARD", "LEFT", "RIGHT"],
         "total_params": sum(s["params"] * max(1, len(s.get("layers", []))) for s in segments),

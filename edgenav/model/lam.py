@@ -7,12 +7,19 @@ Inputs per step (Habitat observation keys, batched: a vectorised env stacks them
   input WITHOUT cropping, so the whole 79 deg HFOV is kept (objects at the image edge matter for
   search; the aspect squeeze is a fixed warp the model learns), then mapped to [-1, 1].
 - ``objectgoal`` int64 [B, 1]: the goal category, as one prompt token.
+- ``egomap`` uint8 [B, S, S, C]: the agent's egocentric map (``edgenav.env.egomap``: local
+  and global scales of explored / obstacle / visited / colour / height, built from depth, rgb,
+  gps and compass), the LAM's memory. It has its own small ViT tower (``MAP_TOWER``) whose
+  pooled tokens follow the frame's: a multi-room search needs to know where it has been and
+  what it has seen, which neither the current frame nor a few past actions tell.
 - ``prev_actions`` int64 [B, HISTORY]: the last four actions, oldest first, -1 = none yet
   (episode start). Four actions cover a 120 deg turn sequence, enough to tell "I am scanning"
-  from "I am walking" and to break LEFT/RIGHT oscillation; position and heading (gps/compass)
-  are left out because the task is egocentric and the paper's LAM uses none.
+  from "I am walking" and to break LEFT/RIGHT oscillation. They are ONE token: the 5^4 = 625
+  histories each have an id, so the prompt costs 3 tokens, not 6 (the decoder's cost is
+  linear in the sequence, and a 14-token step would be 43% prompt).
 Prompt tokens sit at the top of the vocabulary (as OpenVLA's action tokens do): BOS, goal,
-history. The sequence is [vision tokens; BOS, goal, a_{t-4}..a_{t-1}], one KV-free pass per step.
+history. The sequence is [frame tokens; map tokens; BOS, goal, history], one KV-free pass per
+step.
 
 Output: logits over (STOP, FORWARD, LEFT, RIGHT) from an exit head after any of ``exit_layers``
 or from the final head (backbone final norm + the same 2-layer MLP). The 32k-vocabulary lm_head
@@ -21,28 +28,47 @@ of OpenVLA is removed: four discrete actions need no token de-tokenisation.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from edgenav.arch.config import VLAConfig, load_arch
+from edgenav.arch.config import ProjectorConfig, ViTConfig, VLAConfig, load_arch
 from edgenav.arch.llama import RMSNorm
 from edgenav.arch.vla import PrismaticVLA
+from edgenav.env.egomap import EgoMapConfig
 from edgenav.errors import EdgeNavError
 from edgenav.model.exits import DEFAULT_EXIT_LAYERS, ActionHead, check_exit_layers
 from edgenav.model.policies import DecisionLog, ExitPolicy, PolicyStep
 
 NUM_CATEGORIES = 6  # HM3D ObjectNav: chair, bed, plant, toilet, tv_monitor, sofa
 HISTORY = 4
+HISTORY_IDS = 5**HISTORY  # each past action is STOP/FORWARD/LEFT/RIGHT or "none yet"
+PROMPT_TOKENS = 3  # BOS, goal, history
 BOS = 1  # Llama's BOS id
-NAV_TOKENS = NUM_CATEGORIES + 5  # goal ids, then STOP/FORWARD/LEFT/RIGHT/"none" history ids
+NAV_TOKENS = NUM_CATEGORIES + HISTORY_IDS  # goal ids, then one id per action history
+EGOMAP = EgoMapConfig()  # the map the LAM is built for (the env's default map)
+MAP_TOWER = ViTConfig(  # small at every scale: the map is a coarse, low-entropy image
+    hidden_size=64, num_hidden_layers=2, num_attention_heads=2, intermediate_size=256,
+    image_size=EGOMAP.size, patch_size=8, num_channels=EGOMAP.channels, pool_grid=2,
+    pool_mode="concat", name="egomap-vit",
+)  # fmt: skip
+
+
+def lam_config(cfg: VLAConfig) -> VLAConfig:
+    """The architecture with the LAM's map tower attached (unless it declares its own)."""
+    if cfg.map_vision is not None:
+        return cfg
+    proj = ProjectorConfig("gelu-mlp", MAP_TOWER.out_dim, cfg.text.hidden_size)
+    return dataclasses.replace(cfg, map_vision=MAP_TOWER, map_projector=proj)
 
 
 def prompt_ids(objectgoal: Tensor, prev_actions: Tensor, vocab_size: int) -> Tensor:
-    """[B, 2 + HISTORY] token ids: BOS, goal token, history tokens (top of the vocabulary)."""
+    """[B, PROMPT_TOKENS] token ids: BOS, goal token, history token (top of the vocabulary)."""
     goal = objectgoal.reshape(-1).long()
     hist = prev_actions.reshape(goal.shape[0], -1).long()
     if hist.shape[1] != HISTORY:
@@ -52,13 +78,16 @@ def prompt_ids(objectgoal: Tensor, prev_actions: Tensor, vocab_size: int) -> Ten
     if ((hist < -1) | (hist > 3)).any():
         raise EdgeNavError(f"prev_actions {hist.tolist()} outside -1..3")
     base = vocab_size - NAV_TOKENS
-    hist = torch.where(hist < 0, 4, hist)  # "no action yet"
+    digits = hist + 1  # 0 = "no action yet", 1..4 = STOP..RIGHT
+    history = (digits * 5 ** torch.arange(HISTORY - 1, -1, -1)).sum(1)  # oldest most significant
     bos = torch.full_like(goal, BOS)
-    return torch.cat([bos[:, None], (base + goal)[:, None], base + NUM_CATEGORIES + hist], 1)
+    return torch.stack([bos, base + goal, base + NUM_CATEGORIES + history], 1)
 
 
-def frame_pixels(rgb: Tensor, depth: Tensor, image_size: int, channels: int) -> Tensor:
-    """[B, H, W, 3] uint8 + [B, H, W, 1] float -> [B, channels, S, S] float32 in [-1, 1]."""
+def frame_uint8(rgb: Tensor, depth: Tensor, image_size: int, channels: int) -> Tensor:
+    """[B, H, W, 3] uint8 + [B, H, W, 1] float -> [B, S, S, channels] uint8: the resized frame
+    a host sends the accelerator (depth in 1/255 steps of the 4.5 m range, ~1.8 cm). Storing
+    exactly this lets training see the bytes evaluation feeds."""
     if channels not in (3, 4):
         raise EdgeNavError(f"vision encoder has {channels} input channels; the LAM feeds 3 or 4")
     x = rgb.float() / 255.0
@@ -66,7 +95,25 @@ def frame_pixels(rgb: Tensor, depth: Tensor, image_size: int, channels: int) -> 
         x = torch.cat([x, depth.float()], dim=-1)
     x = x.permute(0, 3, 1, 2)
     x = F.interpolate(x, size=(image_size, image_size), mode="bilinear", antialias=True)
-    return x * 2.0 - 1.0
+    return (x.clamp(0, 1) * 255.0).round().to(torch.uint8).permute(0, 2, 3, 1)
+
+
+def image_tensor(image: Tensor) -> Tensor:
+    """[B, S, S, C] uint8 -> [B, C, S, S] float32 in [-1, 1] (frames and maps alike)."""
+    return image.float().permute(0, 3, 1, 2) * (2.0 / 255.0) - 1.0
+
+
+@dataclass
+class NavInput:
+    """One step's host-preprocessed inputs, batched: what the policy sees (and datasets keep)."""
+
+    frame: Tensor  # uint8 [B, S, S, C]: RGB-D resized to the ViT input
+    egomap: Tensor  # uint8 [B, M, M, C']: the egocentric map
+    ids: Tensor  # int64 [B, PROMPT_TOKENS]: BOS, goal, previous actions
+
+    def tensors(self, dtype: torch.dtype = torch.float32) -> tuple[Tensor, Tensor, Tensor]:
+        """(pixels, prompt ids, map): the arguments of ``NavLAM.forward`` / ``act``."""
+        return image_tensor(self.frame).to(dtype), self.ids, image_tensor(self.egomap).to(dtype)
 
 
 def _as_batch(value, dtype) -> Tensor:
@@ -95,11 +142,16 @@ class NavLAM(PrismaticVLA):
 
     @property
     def seq_len(self) -> int:
-        return self.config.num_patches + 2 + HISTORY
+        return self.config.vision_tokens + PROMPT_TOKENS
 
-    def prepare(self, obs: Mapping) -> tuple[Tensor, Tensor]:
-        """Habitat observations (batched, numpy or torch) -> (pixels, prompt ids)."""
-        missing = [k for k in ("rgb", "depth", "objectgoal", "prev_actions") if k not in obs]
+    def prepare(self, obs: Mapping) -> tuple[Tensor, Tensor, Tensor]:
+        """Habitat observations (batched, numpy or torch) -> (pixels, prompt ids, map)."""
+        return self.preprocess(obs).tensors(self._dtype)
+
+    def preprocess(self, obs: Mapping) -> NavInput:
+        """Habitat observations (batched, numpy or torch) -> the uint8 step inputs."""
+        keys = ("rgb", "depth", "egomap", "objectgoal", "prev_actions")
+        missing = [k for k in keys if k not in obs]
         if missing:
             raise EdgeNavError(f"observation lacks {missing} (keys: {sorted(obs)})")
         rgb = _as_batch(obs["rgb"], torch.uint8)
@@ -110,13 +162,20 @@ class NavLAM(PrismaticVLA):
         if rgb.dim() != 4 or rgb.shape[-1] != 3 or depth.shape[:3] != rgb.shape[:3]:
             raise EdgeNavError(f"rgb {list(rgb.shape)} / depth {list(depth.shape)}: need BxHxWx3/1")
         vision = self.config.vision[0]
-        pixels = frame_pixels(rgb, depth, vision.image_size, vision.num_channels)
+        frame = frame_uint8(rgb, depth, vision.image_size, vision.num_channels)
         ids = prompt_ids(
             _as_batch(obs["objectgoal"], torch.int64),
             _as_batch(obs["prev_actions"], torch.int64),
             self.config.text.vocab_size,
         )
-        return pixels.to(self._dtype), ids
+        egomap = _as_batch(obs["egomap"], torch.uint8)
+        m = self.config.map_vision
+        if egomap.shape[1:] != (m.image_size, m.image_size, m.num_channels):
+            raise EdgeNavError(
+                f"egomap {list(egomap.shape)}: the LAM's map tower takes "
+                f"[B, {m.image_size}, {m.image_size}, {m.num_channels}]"
+            )
+        return NavInput(frame, egomap, ids)
 
     @property
     def _dtype(self) -> torch.dtype:
@@ -133,9 +192,9 @@ class NavLAM(PrismaticVLA):
             return self.exits[k](last)
         return self.final_head(self.backbone.norm(last))
 
-    def forward(self, pixels: Tensor, input_ids: Tensor) -> Tensor:
+    def forward(self, pixels: Tensor, input_ids: Tensor, egomap: Tensor) -> Tensor:
         """Full depth, every head: logits [B, K + 1, 4] (exits in order, then final)."""
-        h = self.embed(pixels, input_ids)
+        h = self.embed(pixels, input_ids, egomap)
         cos, sin = self.backbone.rope(h.shape[1], 0, 1, h.dtype)
         logits = []
         for k, (start, end) in enumerate(self._segments()):
@@ -147,8 +206,8 @@ class NavLAM(PrismaticVLA):
     def act(self, obs: Mapping | tuple[Tensor, Tensor], policy: ExitPolicy) -> PolicyStep:
         """One KV-free step for a batch; samples that exit leave the batch, so the layers after
         their exit are never run for them (and not at all once every sample has exited)."""
-        pixels, ids = self.prepare(obs) if isinstance(obs, Mapping) else obs
-        h = self.embed(pixels, ids)
+        pixels, ids, egomap = self.prepare(obs) if isinstance(obs, Mapping) else obs
+        h = self.embed(pixels, ids, egomap)
         cos, sin = self.backbone.rope(h.shape[1], 0, 1, h.dtype)
         log = DecisionLog(h.shape[0], [*self.exit_layers, self.num_layers])
         alive, prev = torch.arange(h.shape[0]), None
@@ -174,6 +233,7 @@ def build_lam(
     cfg = load_arch(arch) if isinstance(arch, str) else arch
     if not isinstance(cfg, VLAConfig):
         raise EdgeNavError(f"arch {cfg.name!r} is a language model, the LAM needs a VLA config")
+    cfg = lam_config(cfg)
     with torch.random.fork_rng(), torch.device(device):
         torch.manual_seed(seed)  # nn.Module init draws from the (forked) global generator
         return NavLAM(cfg, exit_layers).eval()
@@ -183,9 +243,13 @@ def random_observations(cfg: VLAConfig, batch: int, seed: int = 0, hw=(120, 160)
     """Env-shaped observations (Habitat keys and dtypes) for tests and calibration."""
     rng = np.random.default_rng(seed)
     h, w = hw
+    m = lam_config(cfg).map_vision
     return {
         "rgb": rng.integers(0, 256, (batch, h, w, 3), dtype=np.uint8),
         "depth": rng.random((batch, h, w, 1), dtype=np.float32),
+        "egomap": rng.integers(
+            0, 256, (batch, m.image_size, m.image_size, m.num_channels), dtype=np.uint8
+        ),  # fmt: skip
         "objectgoal": rng.integers(0, NUM_CATEGORIES, (batch, 1), dtype=np.int64),
         "prev_actions": rng.integers(-1, 4, (batch, HISTORY), dtype=np.int64),
     }
