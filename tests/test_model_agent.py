@@ -6,7 +6,7 @@ from test_model_common import one_thread  # noqa: F401  (autouse fixture)
 
 from edgenav.env.agents import Agent, run_episode
 from edgenav.env.episodes import EpisodeDataset, generate_dataset
-from edgenav.env.gym_env import EnvConfig, ObjectNavEnv
+from edgenav.env.gym_env import ObjectNavEnv
 from edgenav.env.vector import make_vector_env
 from edgenav.model.agent import LAMAgent, expert_observations
 from edgenav.model.evaluate import env_config
