@@ -23,7 +23,8 @@ from typing import Any
 from orin_emu.atomic import atomic_write
 from orin_emu.ir import Kernel, TensorUse
 
-_SOURCES = ("ops.py", "onnx_trace.py", "lowering.py", "cache.py", "ir.py")
+_SOURCES = ("ops.py", "onnx_trace.py", "lowering.py", "formats.py", "runtime.py", "cache.py",
+            "ir.py")  # fmt: skip
 
 
 @cache

@@ -5,9 +5,10 @@ Two halves:
   (``python -m orin_emu.calibration fit``; a test checks the stored file equals the refit).
   Fitting never reads a fitted value: it solves each one from the measured point and the
   profile's sourced or assumed numbers.
-* A registry ``POINTS`` maps a calibration id to a predictor returning the value in that point's
-  unit. The simulator registers the end-to-end decode points with ``register_point(id, fn)``.
-  ``calibration_report()`` lists measured, predicted and error for every registered point.
+* ``predictors()`` maps each calibration id to a predictor returning the value in that point's
+  unit: this module's microbenchmark and power points (``HARDWARE_POINTS``) and the emulator's
+  end-to-end decode points (``orin_emu.runtime_fit.decode_predictors``), listed explicitly, not
+  registered by importing a module. ``calibration_report()`` lists measured, predicted and error.
 """
 
 from __future__ import annotations
@@ -37,7 +38,6 @@ from orin_emu.profile import Profile, clear_caches, load_profile
 
 CALIBRATION_PATH = Path(__file__).resolve().parent / "data" / "orin-calibration.json"
 Predictor = Callable[[], float]
-POINTS: dict[str, Predictor] = {}
 
 # Shapes of the microbenchmarks (the calibration file names them only in words).
 GEMM_SIZE = 8192  # assumption: "large square" BF16 GEMM taken as 8192^3
@@ -83,12 +83,6 @@ def measured(point_id: str) -> float | tuple[float, float]:
     return float(value)
 
 
-def register_point(point_id: str, fn: Predictor) -> None:
-    """Register a predictor (no arguments -> value in the point's unit) for a calibration id."""
-    measured(point_id)  # the id must exist in the calibration set
-    POINTS[point_id] = fn
-
-
 def error_pct(meas: float | tuple[float, float], pred: float) -> float:
     """Signed relative error; for a range, 0 inside it, else distance to the nearest end."""
     if isinstance(meas, tuple):
@@ -98,13 +92,24 @@ def error_pct(meas: float | tuple[float, float], pred: float) -> float:
     return 100.0 * (pred - meas) / meas
 
 
-def calibration_report(ids: list[str] | None = None) -> list[dict[str, Any]]:
-    """One row per registered point: id, measured, predicted, error_pct, unit."""
+def predictors() -> dict[str, Predictor]:
+    """Every point with a predictor: the hardware points, then the end-to-end decode points."""
+    from orin_emu.runtime_fit import decode_predictors  # it imports this module (``measured``)
+
+    return {**HARDWARE_POINTS, **decode_predictors()}
+
+
+def calibration_report(
+    ids: list[str] | None = None, points: dict[str, Predictor] | None = None
+) -> list[dict[str, Any]]:
+    """One row per point (``points``: default ``predictors()``): id, measured, predicted,
+    error_pct, unit."""
+    points = predictors() if points is None else points
     rows = []
-    for pid in ids or list(POINTS):
-        if pid not in POINTS:
-            raise EmuError(f"no predictor registered for '{pid}'; registered: {', '.join(POINTS)}")
-        meas, pred = measured(pid), float(POINTS[pid]())
+    for pid in ids or list(points):
+        if pid not in points:
+            raise EmuError(f"no predictor for '{pid}'; allowed: {', '.join(points)}")
+        meas, pred = measured(pid), float(points[pid]())
         base, key = split_id(pid)
         unit = calibration_points()[base].get("unit", key)
         rows.append(
@@ -231,7 +236,7 @@ def nx16_soak() -> dict[str, float]:
     return {"power_w": power, "tj_max_c": tj_max, "min_clock_mhz": min_clock}
 
 
-for _id, _fn in {
+HARDWARE_POINTS: dict[str, Predictor] = {
     "dram-read-bw": predict_dram_read_gbs,
     "bf16-gemm": predict_gemm_tflops,
     "fp32-fma": predict_fma_tflops,
@@ -242,8 +247,7 @@ for _id, _fn in {
     "agx32-maxn-cpu-rail": predict_agx32_cpu_rail,
     "nx16-soak.power_w": lambda: nx16_soak()["power_w"],
     "nx16-soak.tj_max_c": lambda: nx16_soak()["tj_max_c"],
-}.items():
-    register_point(_id, _fn)
+}
 
 
 # --- fitting ---------------------------------------------------------------------------------

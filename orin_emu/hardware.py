@@ -25,7 +25,7 @@ import numpy as np
 
 from orin_emu.errors import EmuError
 from orin_emu.ir import Kernel
-from orin_emu.power import gpu_voltage_frac
+from orin_emu.power import gpu_dynamic_scales
 from orin_emu.profile import COMPUTE_DTYPES, PowerMode, Profile
 
 EFFICIENCY_PATH = Path(__file__).resolve().parent / "data" / "gpu_efficiency.json"
@@ -111,10 +111,6 @@ class KernelTable:
         self.l2_candidate = _producer_bytes(kernels)
         self._priced: dict[tuple, _Priced] = {}
 
-    @classmethod
-    def from_kernels(cls, kernels: Sequence[Kernel]) -> KernelTable:
-        return cls(kernels)
-
     def __len__(self) -> int:
         return len(self.flops)
 
@@ -176,12 +172,9 @@ class KernelTable:
         runs; power.module_power_w adds them), so sum(energy) / period is the dynamic power.
         """
         pr = self._prepare(profile, mode, eff or default_efficiency())
-        pw = profile.power
-        v2 = gpu_voltage_frac(profile, clock_mhz) ** 2
-        f_rel = clock_mhz / profile.gpu_clock_ladder_mhz[-1]
-        active_w = pw.gpu_active_w_per_sm * mode.sm_online * f_rel * v2
+        v2, active_w = gpu_dynamic_scales(profile, mode, clock_mhz)
         return (
-            self.flops * pr.pj_per_flop * v2 + pr.dram_bytes * pw.pj_per_dram_byte
+            self.flops * pr.pj_per_flop * v2 + pr.dram_bytes * profile.power.pj_per_dram_byte
         ) * 1e-12 + active_w * np.where(self.launched, times_s, 0.0)
 
     def dram_bytes(

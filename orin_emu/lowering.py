@@ -26,36 +26,17 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
-from orin_emu.errors import EmuError
+from orin_emu.formats import WeightFormat, quantized_ops
 from orin_emu.ir import Kernel, OpNode, TensorUse
+from orin_emu.runtime import Runtime
 
-PRECISIONS = ("fp16", "w8a8", "w8a16", "w4a16", "nf4")
-RUNTIMES = ("tensorrt", "torch-eager", "mlc")
-NF4_KERNELS = ("bnb", "fused")
-QUANTIZED_OPS = {
-    "MatMulBnb4",
-    "MatMulNBits",
-    "MatMulInteger",
-    "MatMulIntegerToFloat",
-    "DynamicQuantizeMatMul",
-    "QuantizeLinear",
-    "DequantizeLinear",
-    "DynamicQuantizeLinear",
-}
 ANCHORS = {"gemm", "conv", "attention"}
 REDUCTIONS = {"reduce", "norm", "softmax"}
 POINTWISE = {"elementwise", "quant", "copy"}
 # fused attention reads Q/K/V in any layout and slice of a packed QKV, and GQA heads natively
 LAYOUT_OPS = {"Transpose", "Expand", "Gather", "Slice"}
-W4_GROUP = 128  # w4a16: one FP16 scale per 128 weights along K (AWQ/GPTQ default group)
-NF4_BLOCK, NF4_BLOCK2 = 64, 256  # bitsandbytes blocksize and the double-quant block of absmax
-LAUNCH_CLASS = {"gemm": "gemm", "conv": "gemm", "attention": "attention"}
+LAUNCH_CLASS = {"gemm": "gemm", "conv": "gemm", "attention": "attention"}  # else "default"
 _FLOAT = {"float32", "float64", "bfloat16", "float16"}
-
-
-def _check(name: str, value: str, allowed: Sequence[str]) -> None:
-    if value not in allowed:
-        raise EmuError(f"unknown {name} {value!r}; allowed: {', '.join(allowed)}")
 
 
 # ---------------------------------------------------------------- precision
@@ -69,72 +50,39 @@ def _size(t: TensorUse) -> float:
     return {"float64": 8.0, "float32": 4.0, "bfloat16": 2.0}[t.dtype]
 
 
-def _stored(name: str, shape: tuple[int, ...], dtype: str, nbytes: float) -> TensorUse:
-    return TensorUse(name, shape, dtype, math.ceil(nbytes), True)
-
-
-def weight_format(w: TensorUse, n: int, k: int, precision: str, double_quant: bool):
-    """The TensorUses that store weight ``w`` ([K, N] or [N, K], N*K params) in ``precision``."""
-    params = math.prod(w.shape)
-    if precision == "fp16":
-        return (w,)
-    if precision in ("w8a8", "w8a16"):  # per-output-channel scale: FP32 for TRT INT8, FP16 else
-        scale = 4 if precision == "w8a8" else 2
-        return (
-            _stored(w.name, w.shape, "int8", params),
-            _stored(f"{w.name}.scale", (n,), "float32" if scale == 4 else "float16", n * scale),
-        )
-    if precision == "w4a16":
-        groups = n * math.ceil(k / W4_GROUP)
-        return (
-            _stored(w.name, w.shape, "int4", params / 2),
-            _stored(f"{w.name}.scale", (groups,), "float16", groups * 2),
-        )
-    blocks = math.ceil(params / NF4_BLOCK)
-    packed = _stored(w.name, w.shape, "nf4", params / 2)
-    if not double_quant:
-        return packed, _stored(f"{w.name}.absmax", (blocks,), "float32", blocks * 4)
-    blocks2 = math.ceil(blocks / NF4_BLOCK2)  # 8-bit absmax per block + FP32 absmax per 256
-    return (
-        packed,
-        _stored(f"{w.name}.absmax", (blocks,), "uint8", blocks),
-        _stored(f"{w.name}.absmax2", (blocks2,), "float32", blocks2 * 4),
-    )
-
-
 def reprice_weights(
-    nodes: Sequence[OpNode], precision: str, *, double_quant: bool = True
+    nodes: Sequence[OpNode], fmt: WeightFormat, *, double_quant: bool = True
 ) -> list[OpNode]:
-    """Store every plain GEMM/Conv weight in ``precision``; activations become FP16.
+    """Store every plain GEMM/Conv weight in ``fmt``; activations become FP16.
 
     4-bit formats apply to MatMul/Gemm weights only (bitsandbytes and weight-only 4-bit kernels
     handle linear layers; a conv patch embedding stays FP16, INT8 formats cover convs too).
     w8a8 also quantizes each GEMM's activation input once (a ``quant`` node the fused runtimes
     fold into the producer). A trace that already holds quantized operators keeps its weights.
     """
-    _check("precision", precision, PRECISIONS)
-    prequantized = any(n.op_type in QUANTIZED_OPS for n in nodes)
+    stored_ops = quantized_ops()
+    prequantized = any(n.op_type in stored_ops for n in nodes)
     nodes = [_to_fp16(n, weights=not prequantized) for n in nodes]
-    if prequantized or precision == "fp16":
+    if prequantized or not fmt.quantized:
         return nodes
     out: list[OpNode] = []
     quantized: dict[str, TensorUse] = {}
     for node in nodes:
         w = _plain_weight(node)
-        if w is None or (precision in ("w4a16", "nf4") and node.kind == "conv"):
+        if w is None or (node.kind == "conv" and not fmt.covers_conv):
             out.append(node)
             continue
         _, n, k = node.gemm_mnk
-        fmt = weight_format(w, n, k, precision, double_quant)
+        stored = fmt.stored(w, n, k, double_quant)
         ins = [t for t in node.inputs if t.name != w.name]
         compute = node.compute_dtype
-        if precision == "w8a8":
+        if fmt.int8_activations:
             x = ins[0]
             if x.name not in quantized:
                 quantized[x.name] = _quantize_node(x, node, out)
             ins[0], compute = quantized[x.name], "int8"
         out.append(
-            dataclasses.replace(node, inputs=(ins[0], *fmt, *ins[1:]), compute_dtype=compute)
+            dataclasses.replace(node, inputs=(ins[0], *stored, *ins[1:]), compute_dtype=compute)
         )
     return out
 
@@ -194,12 +142,9 @@ class _Unit:
     consumers: set[int] = field(default_factory=set)
 
 
-def lower(nodes: Sequence[OpNode], runtime: str, nf4_kernel: str = "bnb") -> list[Kernel]:
+def lower(nodes: Sequence[OpNode], runtime: Runtime, nf4_kernel: str = "bnb") -> list[Kernel]:
     """Kernels ``runtime`` launches for the trace, in execution order (views are dropped)."""
-    _check("runtime", runtime, RUNTIMES)
-    _check("nf4_kernel", nf4_kernel, NF4_KERNELS)
-    fused = runtime != "torch-eager"
-    split_nf4 = nf4_kernel == "bnb" and runtime != "mlc"
+    fused, split_nf4 = runtime.fuses, runtime.splits_nf4(nf4_kernel)
     units = _units(nodes, fused, split_nf4)
     producers = {t.name: u.index for u in units for t in u.node.outputs}
     for u in units:
@@ -455,9 +400,7 @@ def _kernel(group: list[_Unit], producers: dict[str, int], fused: bool) -> Kerne
         weight_bytes=float(sum(t.nbytes for t in ins if t.is_weight)),
         compute_dtype=lead.node.compute_dtype,
         gemm_mnk=None if kind == "attention" else lead.node.gemm_mnk,
-        launch_class={"gemm": "gemm", "conv": "gemm", "attention": "attention"}.get(
-            kind, "default"
-        ),
+        launch_class=LAUNCH_CLASS.get(kind, "default"),
         nodes=tuple(u.node.name for u in group),
         segment=lead.node.segment,
         layer=lead.node.layer,

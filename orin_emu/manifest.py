@@ -5,7 +5,7 @@
     DIR/manifest.json
     DIR/<segment>.onnx ...
 
-manifest.json (format "orin-emu-segments/1")::
+manifest.json (format ``FORMAT``, "orin-emu-segments/1")::
 
     {
       "format": "orin-emu-segments/1",
@@ -36,4 +36,233 @@ file. Segment graphs may have symbolic dims named ``seq`` (tokens in this pass) 
 count of one instance of the segment (the exporter's count, for cross-checks). A segment may
 carry its own ``precision`` (e.g. FP16 vision and heads beside an NF4 decoder); the emulator
 prices it in that format unless the user asks for another.
+
+Here the contract is code: ``Manifest`` / ``SegmentSpec`` are parsed and validated once
+(``Manifest.read``; every error is one line naming the file and the key), exporters write
+through ``Manifest.to_json``, and ``SimModel`` is what the simulator needs of a model
+(``orin_emu.segments.SegmentedModel`` implements it from the graphs; tests use a fake).
+Keys beyond the format (an exporter's own notes) are kept in ``extra`` and written back.
 """
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+
+from orin_emu.errors import EmuError
+from orin_emu.formats import FORMATS
+
+if TYPE_CHECKING:
+    from orin_emu.formats import WeightFormat
+    from orin_emu.ir import Kernel
+    from orin_emu.runtime import Runtime
+
+FORMAT = "orin-emu-segments/1"
+ROLES = ("vision", "embed", "decoder", "exit_head", "final_head", "lm_head", "single")
+_SEGMENT_KEYS = ("name", "role", "onnx", "layers", "after_layer", "precision",
+                 "shares_weights_with", "params")  # fmt: skip
+_MANIFEST_KEYS = ("format", "model", "variant", "precision", "num_layers", "exit_layers",
+                  "tokens", "segments")  # fmt: skip
+
+
+@dataclass(frozen=True)
+class SegmentSpec:
+    """One segment: a graph file, its role, and the role's fields."""
+
+    name: str
+    role: str
+    onnx: str
+    params: int = 0
+    layers: tuple[int, ...] = ()  # decoder: the layer indices this template stands for
+    after_layer: int | None = None  # exit_head: the layer it reads
+    precision: str | None = None  # how this segment's weights are stored, if not the model's
+    shares_weights_with: str | None = None  # tied weights (lm_head = embedding), stored once
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def copies(self) -> int:
+        """Instances the model runs (a decoder template once per layer)."""
+        return max(len(self.layers), 1) if self.role == "decoder" else 1
+
+    def to_json(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"name": self.name, "role": self.role, "onnx": self.onnx}
+        if self.role == "decoder":
+            out["layers"] = list(self.layers)
+        optional = ("after_layer", "precision", "shares_weights_with")
+        out |= {k: getattr(self, k) for k in optional if getattr(self, k) is not None}
+        return out | self.extra | {"params": self.params}
+
+
+@dataclass(frozen=True)
+class Manifest:
+    """A validated manifest.json (see the module docstring)."""
+
+    model: str
+    num_layers: int
+    segments: tuple[SegmentSpec, ...]
+    variant: str = ""
+    precision: str | None = None
+    exit_layers: tuple[int, ...] = ()
+    tokens: dict[str, int] = field(default_factory=dict)
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def read(cls, path: str | Path) -> tuple[Manifest, Path]:
+        """(manifest, folder holding its graphs) from a manifest.json or its folder."""
+        path = Path(path)
+        path = path / "manifest.json" if path.is_dir() else path
+        if not path.is_file():
+            raise EmuError(f"manifest not found: {path}")
+        try:
+            data = json.loads(path.read_text())
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise EmuError(f"{path}: not valid JSON ({exc})") from None
+        root = path.resolve().parent
+        return cls.parse(data, root, str(path)), root
+
+    @classmethod
+    def parse(cls, m: Any, root: Path, where: str) -> Manifest:
+        """Validate ``m`` (the JSON object); one-line EmuError naming the key when it is wrong."""
+        if not isinstance(m, dict):
+            raise EmuError(f"{where}: the manifest must be a JSON object")
+        if m.get("format") != FORMAT:
+            raise EmuError(f"{where}: format must be {FORMAT!r}, got {m.get('format')!r}")
+        layers = m.get("num_layers")
+        if not isinstance(layers, int) or isinstance(layers, bool) or layers < 1:
+            raise EmuError(f"{where}: num_layers must be an integer >= 1, got {layers!r}")
+        exits = _int_list(m.get("exit_layers", []), 1, layers - 1, f"{where}: exit_layers")
+        tokens = m.get("tokens", {})
+        if not isinstance(tokens, dict) or not all(
+            isinstance(v, int) and v >= 0 for v in tokens.values()
+        ):
+            raise EmuError(f"{where}: tokens must map names to integers >= 0")
+        _check_precision(m.get("precision"), f"{where}: precision")
+        segs = m.get("segments")
+        if not isinstance(segs, list) or not segs:
+            raise EmuError(f"{where}: segments must be a non-empty list")
+        specs: list[SegmentSpec] = []
+        for i, seg in enumerate(segs):
+            spec = _segment(seg, root, layers, f"{where}: segments[{i}]")
+            if any(s.name == spec.name for s in specs):
+                raise EmuError(f"{where}: segments[{i}]: duplicate segment name {spec.name!r}")
+            specs.append(spec)
+        return cls(
+            model=str(m.get("model", "?")),
+            num_layers=layers,
+            segments=tuple(specs),
+            variant=str(m.get("variant", "")),
+            precision=m.get("precision"),
+            exit_layers=exits,
+            tokens=dict(tokens),
+            extra={k: v for k, v in m.items() if k not in _MANIFEST_KEYS},
+        )
+
+    def to_json(self) -> dict[str, Any]:
+        """The manifest.json object (what ``parse`` reads back)."""
+        return {
+            "format": FORMAT,
+            "model": self.model,
+            "variant": self.variant,
+            "precision": self.precision,
+            "num_layers": self.num_layers,
+            "exit_layers": list(self.exit_layers),
+            "tokens": dict(self.tokens),
+            "segments": [s.to_json() for s in self.segments],
+            **self.extra,
+        }
+
+    def by_role(self, role: str) -> list[SegmentSpec]:
+        return [s for s in self.segments if s.role == role]
+
+    def segment(self, name: str) -> SegmentSpec:
+        for s in self.segments:
+            if s.name == name:
+                return s
+        names = ", ".join(s.name for s in self.segments)
+        raise EmuError(f"unknown segment {name!r}; the manifest has {names}")
+
+
+@runtime_checkable
+class SimModel(Protocol):
+    """What the simulator needs of a model: its manifest, kernels per pass, stored weights."""
+
+    @property
+    def manifest(self) -> Manifest: ...
+
+    def kernels(
+        self,
+        segment: str,
+        *,
+        seq: int,
+        past: int = 0,
+        runtime: Runtime,
+        precision: WeightFormat | None = None,
+        nf4_kernel: str = "bnb",
+    ) -> list[Kernel]:
+        """Kernels of one pass of ``segment`` with ``seq``/``past`` bound, lowered for
+        ``runtime`` with plain weights stored in ``precision`` (None: as the graph stores them)."""
+        ...
+
+    def weight_bytes(
+        self, precision: WeightFormat | None = None, runtime: Runtime | None = None
+    ) -> dict[str, int]:
+        """Stored weight bytes of one instance of each segment, as ``runtime`` stores them."""
+        ...
+
+
+def _check_precision(value: Any, where: str) -> None:
+    if value is not None and value not in FORMATS:
+        raise EmuError(f"{where} {value!r} is not one of {', '.join(FORMATS.names())}")
+
+
+def _segment(seg: Any, root: Path, layers: int, at: str) -> SegmentSpec:
+    if not isinstance(seg, dict) or not isinstance(seg.get("name"), str) or not seg["name"]:
+        raise EmuError(f"{at}: each segment needs a non-empty string 'name'")
+    role = seg.get("role")
+    if role not in ROLES:
+        raise EmuError(f"{at}.role: {role!r} is not one of {', '.join(ROLES)}")
+    _check_graph_path(seg.get("onnx"), root, f"{at}.onnx")
+    _check_precision(seg.get("precision"), f"{at}.precision")
+    decoder_layers: tuple[int, ...] = ()
+    if role == "decoder":
+        decoder_layers = _int_list(seg.get("layers"), 1, layers, f"{at}.layers", nonempty=True)
+    after = None
+    if role == "exit_head":
+        after = _int_list([seg.get("after_layer")], 1, layers - 1, f"{at}.after_layer")[0]
+    params = seg.get("params", 0)
+    if not isinstance(params, int) or isinstance(params, bool) or params < 0:
+        raise EmuError(f"{at}.params: must be an integer >= 0, got {params!r}")
+    tied = seg.get("shares_weights_with")
+    return SegmentSpec(
+        name=seg["name"],
+        role=role,
+        onnx=seg["onnx"],
+        params=params,
+        layers=decoder_layers,
+        after_layer=after,
+        precision=seg.get("precision"),
+        shares_weights_with=tied if isinstance(tied, str) else None,
+        extra={k: v for k, v in seg.items() if k not in _SEGMENT_KEYS},
+    )
+
+
+def _int_list(values: Any, lo: int, hi: int, where: str, nonempty: bool = False) -> tuple[int, ...]:
+    ok = isinstance(values, list) and (values or not nonempty)
+    if not ok or not all(isinstance(v, int) and not isinstance(v, bool) for v in values):
+        raise EmuError(f"{where}: must be a list of integers, got {values!r}")
+    bad = [v for v in values if not lo <= v <= hi]
+    if bad:
+        raise EmuError(f"{where}: {bad[0]} outside {lo}..{hi}")
+    return tuple(values)
+
+
+def _check_graph_path(rel: Any, root: Path, where: str) -> None:
+    if not isinstance(rel, str) or not rel:
+        raise EmuError(f"{where}: must be a file name relative to {root}")
+    target = (root / rel).resolve()
+    if Path(rel).is_absolute() or not target.is_relative_to(root):
+        raise EmuError(f"{where}: {rel!r} leaves the model's folder {root}")
+    if not target.is_file():
+        raise EmuError(f"{where}: {rel!r} not found in {root}")

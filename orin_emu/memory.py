@@ -18,7 +18,13 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+from orin_emu.formats import WeightFormat
 from orin_emu.ir import Kernel
+from orin_emu.manifest import SimModel
+from orin_emu.pricing import PassKernels
+from orin_emu.profile import Profile
+from orin_emu.runtime import Runtime
+from orin_emu.workload import StepPlan
 
 GB = 1e9
 KV_PREFIX = "present"  # present_key / present_value
@@ -119,4 +125,52 @@ def peak_memory(
         kv_cache_bytes=int(kv),
         runtime_bytes=int(cuda_reserved_gb * GB),
         available_bytes=int((dram_gb - os_reserved_gb) * GB),
+    )
+
+
+def _weights_by_instance(
+    model: SimModel, plan: StepPlan, precision: WeightFormat | None, runtime: Runtime
+) -> dict[str, int]:
+    """Stored weight bytes of every segment instance the plan runs (decoder once per layer), in
+    the format ``runtime`` stores them (MLC quantizes lm_head too)."""
+    per_segment = model.weight_bytes(precision, runtime=runtime)
+    used = {p.segment for chunk in plan.chunks for p in chunk.passes}
+    out = {}
+    for seg in model.manifest.segments:
+        if seg.shares_weights_with in used:
+            continue  # tied weights (e.g. lm_head = embedding) are stored once
+        if seg.name in used:
+            out[seg.name] = int(per_segment.get(seg.name, 0)) * seg.copies
+    return out
+
+
+def plan_memory(
+    model: SimModel,
+    plan: StepPlan,
+    runtime: Runtime,
+    precision: WeightFormat | None,
+    nf4_kernel: str,
+    profile: Profile,
+) -> MemoryReport:
+    """Peak memory of the plan: weights used, worst chunk's activations, KV at the end.
+
+    It needs the same kernels the simulator prices (``PassKernels``), not a run."""
+    kernels = PassKernels(model, plan, runtime, precision, nf4_kernel)
+    decoders = {s.name for s in model.manifest.by_role("decoder")}
+    chunks, kv_pass = [], None
+    for chunk in plan.chunks:
+        passes = [kernels(p) for p in chunk.passes]
+        chunks.append((passes, [p.segment in decoders for p in chunk.passes]))
+        kv_pass = next(
+            (ks for p, ks in zip(chunk.passes, passes, strict=True) if p.segment in decoders),
+            kv_pass,
+        )
+    return peak_memory(
+        weights_by_segment=_weights_by_instance(model, plan, precision, runtime),
+        chunks=chunks,
+        kv_pass=kv_pass,
+        num_kv_layers=model.manifest.num_layers,
+        cuda_reserved_gb=profile.cuda_reserved_gb,
+        dram_gb=profile.dram_gb,
+        os_reserved_gb=profile.os_reserved_gb,
     )

@@ -46,21 +46,11 @@ from google.protobuf.message import DecodeError
 
 from orin_emu import ops
 from orin_emu.errors import EmuError
+from orin_emu.formats import quantized_ops
 from orin_emu.ir import DTYPE_BYTES, OpNode, TensorUse
 
 ACTIVATION_INPUTS_KEY = "orin_emu.activation_inputs"
 SEGMENT_KEY = "orin_emu.segment"
-# Ops whose output is never folded even on constant inputs: they define how weights are stored.
-NEVER_FOLD = {
-    "QuantizeLinear",
-    "DequantizeLinear",
-    "DynamicQuantizeLinear",
-    "MatMulBnb4",
-    "MatMulNBits",
-    "MatMulInteger",
-    "MatMulIntegerToFloat",
-    "DynamicQuantizeMatMul",
-}
 SHAPE_OPS = {"Shape", "Size"}
 # folded ops that keep a weight's data (layout or dtype only): their output is that weight
 SAME_DATA_OPS = {"Transpose", "Cast", "Reshape", "Identity", "Squeeze", "Unsqueeze", "Flatten"}
@@ -180,9 +170,10 @@ def constant_tensors(proto: onnx.ModelProto, weights: set[str]) -> tuple[set[str
     """(constant tensor names, names of nodes folded at build time): structure only, no shapes."""
     const = set(weights) | {""}
     folded: set[str] = set()
+    never_fold = quantized_ops()  # they define how weights are stored
     for idx, node in enumerate(proto.graph.node):
         data = node.input[:1] if node.op_type in TYPE_ONLY_SECOND else node.input
-        foldable = node.op_type not in NEVER_FOLD and (
+        foldable = node.op_type not in never_fold and (
             node.op_type in SHAPE_OPS or all(i in const for i in data)
         )
         if foldable:

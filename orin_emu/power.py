@@ -43,6 +43,14 @@ def gpu_voltage_frac(profile: Profile, clock_mhz: float) -> float:
     return _voltage_frac(clock_mhz, ladder[0], ladder[-1], profile.power.v_min_frac)
 
 
+def gpu_dynamic_scales(profile: Profile, mode: PowerMode, clock_mhz: float) -> tuple[float, float]:
+    """(V^2 factor on energy per FLOP, SM activity power in W while a kernel is resident):
+    the one home of the GPU dynamic-power formula, for rail power and per-kernel energy."""
+    v2 = gpu_voltage_frac(profile, clock_mhz) ** 2
+    f_rel = clock_mhz / profile.gpu_clock_ladder_mhz[-1]
+    return v2, profile.power.gpu_active_w_per_sm * mode.sm_online * f_rel * v2
+
+
 def cpu_core_power_w(profile: Profile, cpu_mhz: float) -> float:
     """One busy A78AE core at a clock (cpu_core_active_w is at the device's top CPU clock)."""
     f_hi = profile.cpu_max_mhz
@@ -63,15 +71,13 @@ class Activity:
 def gpu_rail_power_w(profile: Profile, mode: PowerMode, clock_mhz: float, act: Activity) -> float:
     """GPU idle + clock-tree + math power (the part a GPU rail sensor sees)."""
     pw = profile.power
-    v2 = gpu_voltage_frac(profile, clock_mhz) ** 2
-    f_rel = clock_mhz / profile.gpu_clock_ladder_mhz[-1]
+    v2, active_w = gpu_dynamic_scales(profile, mode, clock_mhz)
     pj = {"fp16": pw.pj_per_flop_fp16, "int8": pw.pj_per_flop_int8, "fp32": pw.pj_per_flop_fp32}
     unknown = set(act.flops_per_s) - set(pj)
     if unknown:
         raise EmuError(f"activity: unknown FLOP pipe {sorted(unknown)}; allowed: {', '.join(pj)}")
     math_w = sum(rate * pj[d] for d, rate in act.flops_per_s.items()) * 1e-12 * v2
-    active_w = act.gpu_busy * pw.gpu_active_w_per_sm * mode.sm_online * f_rel * v2
-    return pw.gpu_idle_w + active_w + math_w
+    return pw.gpu_idle_w + act.gpu_busy * active_w + math_w
 
 
 def cpu_rail_power_w(profile: Profile, mode: PowerMode, act: Activity) -> float:
@@ -131,6 +137,31 @@ class TwoNodeRC:
         )
 
 
+AMBIENT_C = (-40.0, 85.0)  # the Orin modules' operating range (industrial grade: -40..85 C)
+CLOCK_CAP = (0.05, 1.0)  # a fixed cap below 5% of the top clock is no sensible experiment
+
+
+def check_thermal_options(
+    profile: Profile, ambient_c: float | None, cooling: str | None, clock_cap: float
+) -> tuple[float, str]:
+    """(ambient C, cooling) after the defaults; the one check of these options, shared by the
+    simulator's config and the thermal model. One-line EmuError naming the flag."""
+    th = profile.thermal
+    ambient = th.ambient_c if ambient_c is None else float(ambient_c)
+    if not AMBIENT_C[0] <= ambient <= AMBIENT_C[1]:  # also rejects NaN
+        raise EmuError(
+            f"--ambient-c {ambient_c}: must be in [{AMBIENT_C[0]:g}, {AMBIENT_C[1]:g}] C"
+        )
+    cooling = th.default_cooling if cooling is None else cooling
+    if cooling not in th.r_c_per_w:
+        raise EmuError(
+            f"--cooling {cooling!r}: unknown for {profile.name}; allowed: {', '.join(th.r_c_per_w)}"
+        )
+    if not CLOCK_CAP[0] <= clock_cap <= CLOCK_CAP[1]:
+        raise EmuError(f"--clock-cap {clock_cap}: must be in [{CLOCK_CAP[0]}, {CLOCK_CAP[1]}]")
+    return ambient, cooling
+
+
 class ThermalModel:
     """Junction and heatsink temperatures and the GPU clock the DVFS governor allows.
 
@@ -148,22 +179,11 @@ class ThermalModel:
         enabled: bool = True,
     ):
         th = profile.thermal
-        self.ambient_c = th.ambient_c if ambient_c is None else float(ambient_c)
-        if not -40.0 <= self.ambient_c <= 85.0:
-            raise EmuError(f"ambient_c {self.ambient_c} out of range; allowed: -40 to 85")
-        self.cooling = th.default_cooling if cooling is None else cooling
-        if self.cooling not in th.r_c_per_w:
-            allowed = ", ".join(th.r_c_per_w)
-            raise EmuError(
-                f"unknown cooling '{self.cooling}' for {profile.name}; allowed: {allowed}"
-            )
-        if not 0.0 < clock_cap <= 1.0:
-            raise EmuError(f"clock_cap {clock_cap} out of range; allowed: (0, 1]")
+        self.ambient_c, self.cooling = check_thermal_options(profile, ambient_c, cooling, clock_cap)
         self.params = th
         self.enabled = enabled
         self.ladder = mode.gpu_clock_steps_mhz
-        cap_mhz = clock_cap * mode.gpu_max_mhz * (1 + 1e-9)
-        self.cap_level = max((i for i, f in enumerate(self.ladder) if f <= cap_mhz), default=0)
+        self.cap_level = mode.cap_level(clock_cap)
         self.level = self.cap_level
         self.r = th.r_c_per_w[self.cooling]  # junction to ambient
         self.rc = TwoNodeRC.build(th.c_die_j_per_c, th.c_j_per_c, th.r_jh_c_per_w, self.r)

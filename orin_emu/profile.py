@@ -40,6 +40,12 @@ class PowerMode:
     cpu_max_mhz: float
     power_budget_w: float  # the mode's module power budget
 
+    def cap_level(self, clock_cap: float) -> int:
+        """Ladder index of the highest step at or below clock_cap x gpu_max_mhz (a fixed
+        throttle snaps down to the ladder; the lowest step when none is that low)."""
+        limit = clock_cap * self.gpu_max_mhz * (1 + 1e-9)
+        return max((i for i, f in enumerate(self.gpu_clock_steps_mhz) if f <= limit), default=0)
+
 
 @dataclass(frozen=True)
 class Profile:
@@ -127,7 +133,6 @@ class PowerParams:
 # ---------------------------------------------------------------------------------------------
 # Schema: key -> (type, low, high). Types: "int", "float", "ladder", "str". Bounds inclusive.
 Spec = tuple[str, float | None, float | None]
-INF = float("inf")
 SCHEMA: dict[str, dict[str, Spec]] = {
     "": {"name": ("str", None, None), "default_power_mode": ("str", None, None)},
     "gpu": {

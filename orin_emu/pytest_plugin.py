@@ -10,11 +10,15 @@ Two ways in (the plugin loads through the ``pytest11`` entry point ``orin_budget
 
 ``model`` is a segment folder / ``manifest.json`` (``edgenav export`` writes one) or an ONNX
 file. Budgets: ``mean_ms``, ``p50_ms``, ``p95_ms``, ``p99_ms``, ``max_ms``, ``peak_memory_gb``,
-``energy_mj_per_step``; other keywords are emulator options (``SIM_OPTIONS``, ``WORKLOAD_OPTIONS``).
+``energy_mj_per_step``; other keywords are emulator options: the fields of ``SimConfig`` and
+``WorkloadOptions`` (``options()``); ``runtime``, ``precision`` and ``workload`` take the names in
+their registries (``orin_emu.runtime.RUNTIMES``, ``orin_emu.formats.FORMATS``,
+``orin_emu.workload.WORKLOADS``).
 """
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -23,10 +27,16 @@ from orin_emu.errors import EmuError
 
 LATENCY_BUDGETS = ("mean", "p50", "p95", "p99", "max")
 OTHER_BUDGETS = ("peak_memory_gb", "energy_mj_per_step")
-SIM_OPTIONS = ("power_mode", "runtime", "precision", "nf4_kernel", "cpu_load", "ambient_c",
-               "cooling", "clock_cap", "thermal", "period_ms", "seed")  # fmt: skip
-WORKLOAD_OPTIONS = ("steps", "prompt_tokens", "new_tokens", "exit_layers", "exit_probs",
-                    "depth_trace")  # fmt: skip
+
+
+def options() -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """(simulator options, workload options): the configs' own fields, so none is missed."""
+    from orin_emu.sim import SimConfig
+    from orin_emu.workload import WorkloadOptions
+
+    sim = tuple(f.name for f in dataclasses.fields(SimConfig) if f.name != "profile")
+    workload = tuple(f.name for f in dataclasses.fields(WorkloadOptions) if f.name != "seed")
+    return sim, workload
 
 
 def _load(model):
@@ -39,22 +49,23 @@ def _load(model):
 
 
 def emulate_summary(
-    model, *, profile: str = "jetson-agx-orin-64gb", workload: str = "nav-step", **options
+    model, *, profile: str = "jetson-agx-orin-64gb", workload: str = "nav-step", **given
 ) -> dict:
     """Emulate and return the summary dict; unknown option names are an EmuError."""
     from orin_emu.profile import load_profile
     from orin_emu.sim import SimConfig, run_workload
     from orin_emu.workload import WorkloadOptions
 
-    unknown = set(options) - set(SIM_OPTIONS) - set(WORKLOAD_OPTIONS)
+    sim_names, workload_names = options()
+    unknown = set(given) - set(sim_names) - set(workload_names)
     if unknown:
         raise EmuError(
             f"orin_emulate: unknown option(s) {sorted(unknown)}; allowed: "
-            f"{', '.join(SIM_OPTIONS + WORKLOAD_OPTIONS)}"
+            f"{', '.join(sim_names + workload_names)}"
         )
-    sim = {k: v for k, v in options.items() if k in SIM_OPTIONS}
-    wl = {k: tuple(v) if isinstance(v, list) else v for k, v in options.items()
-          if k in WORKLOAD_OPTIONS}  # fmt: skip
+    sim = {k: v for k, v in given.items() if k in sim_names}
+    wl = {k: tuple(v) if isinstance(v, list) else v for k, v in given.items()
+          if k in workload_names}  # fmt: skip
     wl.setdefault("steps", 200)
     cfg = SimConfig(profile=load_profile(profile), **sim)
     opts = WorkloadOptions(seed=cfg.seed, **wl)

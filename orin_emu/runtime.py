@@ -9,7 +9,7 @@ All CPU costs are for one Cortex-A78AE core at ``REF_CPU_MHZ`` (the fastest cloc
 profile runs its CPU at) and scale inversely with the power mode's CPU clock. No per-launch cost
 is published for Orin; each value below is an assumption with its reasoning written next to it.
 Parameters that the end-to-end calibration points do pin are fitted (``data/runtime_fit.json``,
-written by ``orin_emu.calibrate_runtime``) and override the assumed defaults at load time.
+written by ``orin_emu.runtime_fit``) and override the assumed defaults at load time.
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ from importlib import resources
 
 from orin_emu.errors import EmuError
 from orin_emu.profile import PowerMode
+from orin_emu.registry import Registry
 
 # A78AE max clock of AGX Orin MAXN (nvpmodel: 12 cores @ 2201.6 MHz; orin.md). Per-op host
 # costs below are stated at this clock.
@@ -32,6 +33,9 @@ FIT_FILE = "runtime_fit.json"
 # transformers skip the output embedding when quantizing, and TensorRT-LLM/AWQ leave lm_head
 # unquantized by default. A runtime that quantizes them too overrides ``Runtime.fp16_roles``.
 FP16_ROLES = frozenset({"lm_head"})
+# How bitsandbytes-style NF4 runs where a runtime leaves it to bitsandbytes: "bnb" = fused GEMV
+# for one token, dequantize + FP16 GEMM for more; "fused" = dequantize inside every GEMM.
+NF4_KERNELS = ("bnb", "fused")
 
 
 @dataclass(frozen=True)
@@ -44,6 +48,8 @@ class Runtime:
     segment_us: float  # fixed CPU cost of enqueueing one segment (engine/VM function call)
     whole_segment: bool  # True: the GPU sees a segment's kernels only once all are enqueued
     sync_us: float  # CPU cost of a device-to-host copy + stream sync of a few bytes
+    fuses: bool  # fuses epilogues, norms, attention and QDQ (a prebuilt graph); else 1 op/kernel
+    own_nf4_kernels: bool = False  # dequantizes 4-bit inside its own GEMMs (no bitsandbytes)
     gpu_gap_us: float = 0.0  # GPU idle between dependent kernels beyond the HW launch latency
     token_us: float = 0.0  # host work per decoded token (sampling, stop check, detokenise)
     fp16_roles: frozenset[str] = FP16_ROLES  # roles kept FP16 under any --precision
@@ -53,6 +59,12 @@ class Runtime:
         """CPU time to enqueue ``n_kernels`` kernels as one unit (one segment or one op)."""
         per_kernel = self.launch_us + self.dispatch_us
         return self.segment_us + n_kernels * per_kernel
+
+    def splits_nf4(self, nf4_kernel: str) -> bool:
+        """Whether an NF4 GEMM of many tokens runs as dequantize + FP16 GEMM (bitsandbytes)."""
+        if nf4_kernel not in NF4_KERNELS:
+            raise EmuError(f"unknown nf4_kernel {nf4_kernel!r}; allowed: {', '.join(NF4_KERNELS)}")
+        return nf4_kernel == "bnb" and not self.own_nf4_kernels
 
 
 # Assumed host costs. Sources / reasoning:
@@ -69,38 +81,46 @@ class Runtime:
 #   quantization/group_quantization.py), unlike bitsandbytes/TensorRT-LLM which keep it FP16.
 # - A device-to-host sync of a few bytes: cudaMemcpyAsync + cudaStreamSynchronize round trip;
 #   ~10 us on x86 (assumption), ~20 us on the A78AE.
-_DEFAULTS: dict[str, Runtime] = {
-    "tensorrt": Runtime(
+# - MLC compiles its own 4-bit GEMMs (TVM), so bitsandbytes' NF4 kernels never run there.
+RUNTIMES: Registry[Runtime] = Registry("runtime")
+RUNTIMES.register(
+    Runtime(
         name="tensorrt",
         launch_us=5.0,
         dispatch_us=0.0,
         segment_us=20.0,
         whole_segment=True,
         sync_us=20.0,
+        fuses=True,
         source="assumed: CUDA launch ~2.5 us x86 -> 5 us A78AE; enqueueV3 call 20 us",
-    ),
-    "torch-eager": Runtime(
+    )
+)
+RUNTIMES.register(
+    Runtime(
         name="torch-eager",
         launch_us=5.0,
         dispatch_us=20.0,
         segment_us=0.0,
         whole_segment=False,
         sync_us=20.0,
+        fuses=False,
         source="assumed: eager per-op overhead ~10 us x86 -> 20 us A78AE, plus the launch",
-    ),
-    "mlc": Runtime(
+    )
+)
+RUNTIMES.register(
+    Runtime(
         name="mlc",
         launch_us=5.0,
         dispatch_us=2.0,
         segment_us=10.0,
         whole_segment=True,
         sync_us=20.0,
+        fuses=True,
+        own_nf4_kernels=True,
         fp16_roles=frozenset(),
         source="assumed: TVM packed call 2 us + launch; gpu_gap_us, token_us fitted",
-    ),
-}
-
-RUNTIMES: tuple[str, ...] = tuple(_DEFAULTS)
+    )
+)
 
 
 @cache
@@ -115,9 +135,7 @@ def _fitted() -> dict[str, dict[str, float]]:
 
 def get_runtime(name: str, *, fitted: bool = True) -> Runtime:
     """The named runtime, with its fitted parameters applied unless ``fitted=False``."""
-    if name not in _DEFAULTS:
-        raise EmuError(f"unknown runtime {name!r}; choose one of {', '.join(RUNTIMES)}")
-    runtime = _DEFAULTS[name]
+    runtime = RUNTIMES.get(name)
     return replace(runtime, **_fitted().get(name, {})) if fitted else runtime
 
 

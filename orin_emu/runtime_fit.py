@@ -15,16 +15,17 @@ ONNX; ``edgenav calibrate --refresh-graphs`` re-exports them from the architectu
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from datetime import UTC, datetime
-from functools import cache
+from functools import cache, partial
 from pathlib import Path
 
 import numpy as np
 
 from orin_emu.atomic import atomic_write
-from orin_emu.calibration import measured, register_point
+from orin_emu.calibration import Predictor, measured
 from orin_emu.profile import load_profile
-from orin_emu.runtime import FIT_FILE
+from orin_emu.runtime import FIT_FILE, get_runtime
 
 DATA = Path(__file__).resolve().parent / "data"
 GRAPHS_DIR = DATA / "decode_graphs"
@@ -53,9 +54,9 @@ def predict_decode_tps(arch: str, params: dict[str, float] | None = None) -> flo
     from orin_emu.sim import SimConfig, run_workload
     from orin_emu.workload import WorkloadOptions
 
-    overrides = tuple(sorted((params or {}).items()))
-    cfg = SimConfig(profile=load_profile(PROFILE), power_mode=MODE, runtime=RUNTIME,
-                    precision=PRECISION, jitter=0.0, runtime_params=overrides)  # fmt: skip
+    runtime = replace(get_runtime(RUNTIME, fitted=False), **params) if params else RUNTIME
+    cfg = SimConfig(profile=load_profile(PROFILE), power_mode=MODE, runtime=runtime,
+                    precision=PRECISION, jitter=0.0)  # fmt: skip
     opts = WorkloadOptions(steps=1, prompt_tokens=PROMPT_TOKENS, new_tokens=NEW_TOKENS)
     return float(
         run_workload(_model(arch), "llm-decode", opts, cfg).summary()["decode_tokens_per_s"]
@@ -109,5 +110,6 @@ def write_runtime_fit(path: Path = FIT_PATH) -> dict:
     return data
 
 
-for _id, _arch in DECODE_POINTS.items():
-    register_point(_id, lambda arch=_arch: predict_decode_tps(arch))
+def decode_predictors() -> dict[str, Predictor]:
+    """The decode points' predictors with the fitted parameters (for the calibration report)."""
+    return {pid: partial(predict_decode_tps, arch) for pid, arch in DECODE_POINTS.items()}

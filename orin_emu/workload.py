@@ -20,6 +20,8 @@ from pathlib import Path
 import numpy as np
 
 from orin_emu.errors import EmuError
+from orin_emu.manifest import SimModel
+from orin_emu.registry import Registry
 
 FRAME_PREPROCESS_US = 1000.0  # assumption, see module docstring
 DEFAULT_PROMPT_TOKENS = 24  # a short navigation instruction (OpenVLA's prompt template + task)
@@ -76,46 +78,43 @@ class WorkloadOptions:
     seed: int = 0
 
 
-def _segments_by_role(model, role: str) -> list[dict]:
-    return [s for s in model.segments if s.get("role") == role]
-
-
-def _one(model, role: str) -> dict:
-    found = _segments_by_role(model, role)
+def _one(model: SimModel, role: str) -> str:
+    """The name of the model's (first) segment with ``role``."""
+    found = model.manifest.by_role(role)
     if not found:
-        names = ", ".join(sorted({s.get("role", "?") for s in model.segments}))
+        names = ", ".join(sorted({s.role for s in model.manifest.segments}))
         raise EmuError(
-            f"model {model.manifest.get('model', '?')!r} has no {role!r} segment "
-            f"(roles present: {names})"
+            f"model {model.manifest.model!r} has no {role!r} segment (roles present: {names})"
         )
-    return found[0]
+    return found[0].name
 
 
-def _decoder_for(model, layer: int) -> str:
-    for seg in _segments_by_role(model, "decoder"):
-        if layer in seg.get("layers", ()):
-            return seg["name"]
-    raise EmuError(f"no decoder segment covers layer {layer} of {model.num_layers}")
+def _decoder_for(model: SimModel, layer: int) -> str:
+    for seg in model.manifest.by_role("decoder"):
+        if layer in seg.layers:
+            return seg.name
+    raise EmuError(f"no decoder segment covers layer {layer} of {model.manifest.num_layers}")
 
 
-def _layers(model, first: int, last: int, seq: int, past: int) -> tuple[Pass, ...]:
+def _layers(model: SimModel, first: int, last: int, seq: int, past: int) -> tuple[Pass, ...]:
     """Decoder passes for layers first..last (1-based, inclusive)."""
     return tuple(Pass(_decoder_for(model, i), seq, past, i) for i in range(first, last + 1))
 
 
-def _exit_head(model, layer: int) -> str:
-    for seg in _segments_by_role(model, "exit_head"):
-        if int(seg.get("after_layer", -1)) == layer:
-            return seg["name"]
-    have = sorted(int(s.get("after_layer", -1)) for s in _segments_by_role(model, "exit_head"))
+def _exit_head(model: SimModel, layer: int) -> str:
+    heads = model.manifest.by_role("exit_head")
+    for seg in heads:
+        if seg.after_layer == layer:
+            return seg.name
+    have = sorted(s.after_layer for s in heads)
     raise EmuError(
-        f"model {model.manifest.get('model', '?')!r} has no exit head after layer "
+        f"model {model.manifest.model!r} has no exit head after layer "
         f"{layer} (exit heads after layers: {have or 'none'})"
     )
 
 
-def _tokens(model, key: str, default: int) -> int:
-    return int(model.manifest.get("tokens", {}).get(key, default))
+def _tokens(model: SimModel, key: str, default: int) -> int:
+    return int(model.manifest.tokens.get(key, default))
 
 
 def read_depth_trace(path: str | Path, num_layers: int) -> np.ndarray:
@@ -160,11 +159,11 @@ def _routes_for_depths(
 
 def _nav_routes(model, opts: WorkloadOptions) -> tuple[tuple[int, ...], np.ndarray]:
     """Exit layers and per-step route indices from --exit-probs or --depth-trace."""
-    num_layers = model.num_layers
+    num_layers = model.manifest.num_layers
     if opts.depth_trace:
         depths = read_depth_trace(opts.depth_trace, num_layers)
         exits = tuple(opts.exit_layers) or tuple(
-            sorted({int(d) for d in depths if d < num_layers} | set(model.exit_layers))
+            sorted({int(d) for d in depths if d < num_layers} | set(model.manifest.exit_layers))
         )
         reps = -(-opts.steps // len(depths))  # repeat the trace in order when --steps is longer
         depths = np.tile(depths, reps)[: opts.steps]
@@ -179,7 +178,7 @@ def _nav_routes(model, opts: WorkloadOptions) -> tuple[tuple[int, ...], np.ndarr
 
 def _frame_passes(model, vision: int, prompt: int) -> tuple[Pass, ...]:
     """One camera frame through the vision encoder and the prompt through the embedding."""
-    return (Pass(_one(model, "vision")["name"], vision), Pass(_one(model, "embed")["name"], prompt))
+    return (Pass(_one(model, "vision"), vision), Pass(_one(model, "embed"), prompt))
 
 
 def _prefix_routes(n_chunks: int) -> tuple[tuple[int, ...], ...]:
@@ -193,18 +192,15 @@ def nav_step(model, opts: WorkloadOptions, token_us: float = 0.0) -> StepPlan:
     vision = _tokens(model, "vision", 0)
     prompt = opts.prompt_tokens or _tokens(model, "prompt", DEFAULT_PROMPT_TOKENS)
     seq = vision + prompt
-    bounds = (0, *exits, model.num_layers)
+    depth = model.manifest.num_layers
+    bounds = (0, *exits, depth)
     chunks = []
     for i, (lo, hi) in enumerate(zip(bounds[:-1], bounds[1:], strict=True)):
-        head = (
-            Pass(_exit_head(model, hi), 1)
-            if hi < model.num_layers
-            else Pass(_one(model, "final_head")["name"], 1)
-        )
+        head = Pass(_exit_head(model, hi) if hi < depth else _one(model, "final_head"), 1)
         first = _frame_passes(model, vision, prompt) if i == 0 else ()
         chunks.append(
             Chunk(
-                name=f"layers {lo + 1}-{hi}" + (" + exit" if hi < model.num_layers else " + head"),
+                name=f"layers {lo + 1}-{hi}" + (" + exit" if hi < depth else " + head"),
                 passes=(*first, *_layers(model, lo + 1, hi, seq, 0), head),
                 host_us=FRAME_PREPROCESS_US if i == 0 else 0.0,
             )
@@ -213,7 +209,7 @@ def nav_step(model, opts: WorkloadOptions, token_us: float = 0.0) -> StepPlan:
         "nav-step",
         tuple(chunks),
         _prefix_routes(len(chunks)),
-        (*exits, model.num_layers),
+        (*exits, depth),
         step_routes,
         exits,
         {"seq": seq, "prompt": prompt},
@@ -222,7 +218,7 @@ def nav_step(model, opts: WorkloadOptions, token_us: float = 0.0) -> StepPlan:
 
 def _decode_chunks(model, context: int, new_tokens: int, token_us: float) -> list[Chunk]:
     """Tokens 2..new_tokens, one chunk each (token 1 comes from the prefill's logits)."""
-    embed, head = _one(model, "embed")["name"], _one(model, "lm_head")["name"]
+    embed, head = _one(model, "embed"), _one(model, "lm_head")
     chunks = []
     for t in range(1, new_tokens):
         past = context + t - 1
@@ -231,7 +227,7 @@ def _decode_chunks(model, context: int, new_tokens: int, token_us: float) -> lis
                 name=f"decode {t + 1}",
                 passes=(
                     Pass(embed, 1, past),
-                    *_layers(model, 1, model.num_layers, 1, past),
+                    *_layers(model, 1, model.manifest.num_layers, 1, past),
                     Pass(head, 1, past),
                 ),
                 host_us=token_us,
@@ -249,7 +245,7 @@ def _single_route(plan_chunks: list[Chunk], name: str, model, opts: WorkloadOpti
         name,
         tuple(plan_chunks),
         routes,
-        (model.num_layers,),
+        (model.manifest.num_layers,),
         np.zeros(opts.steps, dtype=np.int64),
         (),
         meta,
@@ -261,12 +257,12 @@ def vla_actions(model, opts: WorkloadOptions, token_us: float = 0.0) -> StepPlan
     prompt = opts.prompt_tokens or _tokens(model, "prompt", DEFAULT_PROMPT_TOKENS)
     seq = _tokens(model, "vision", 0) + prompt
     new = opts.new_tokens or 7  # OpenVLA: one token per action dimension (7-DoF)
-    lm = _one(model, "lm_head")["name"]
+    lm = _one(model, "lm_head")
     prefill = Chunk(
         name="vision + prefill",
         passes=(
             *_frame_passes(model, seq - prompt, prompt),
-            *_layers(model, 1, model.num_layers, seq, 0),
+            *_layers(model, 1, model.manifest.num_layers, seq, 0),
             Pass(lm, 1, 0),
         ),
         host_us=FRAME_PREPROCESS_US + token_us,
@@ -283,9 +279,9 @@ def llm_decode(model, opts: WorkloadOptions, token_us: float = 0.0) -> StepPlan:
     prefill = Chunk(
         name="prefill",
         passes=(
-            Pass(_one(model, "embed")["name"], prompt),
-            *_layers(model, 1, model.num_layers, prompt, 0),
-            Pass(_one(model, "lm_head")["name"], 1, 0),
+            Pass(_one(model, "embed"), prompt),
+            *_layers(model, 1, model.manifest.num_layers, prompt, 0),
+            Pass(_one(model, "lm_head"), 1, 0),
         ),
         host_us=token_us,
         prefill_tokens=prompt,
@@ -298,16 +294,30 @@ def single_pass(model, opts: WorkloadOptions, token_us: float = 0.0) -> StepPlan
     """One forward of every segment in manifest order (an --onnx graph is one segment)."""
     del token_us
     seq = opts.prompt_tokens or 1
-    passes = tuple(Pass(s["name"], seq, 0) for s in model.segments)
+    passes = tuple(Pass(s.name, seq, 0) for s in model.manifest.segments)
     return _single_route([Chunk("forward", passes)], "single-pass", model, opts, {"seq": seq})
 
 
-WORKLOADS: dict[str, Callable[..., StepPlan]] = {
-    "nav-step": nav_step,
-    "vla-actions": vla_actions,
-    "llm-decode": llm_decode,
-    "single-pass": single_pass,
-}
+@dataclass(frozen=True)
+class Workload:
+    """A named step plan: ``plan(model, opts, token_us)`` builds it for a model."""
+
+    name: str
+    plan: Callable[..., StepPlan]
+
+    @property
+    def description(self) -> str:
+        return (self.plan.__doc__ or "").strip().splitlines()[0]
+
+
+WORKLOADS: Registry[Workload] = Registry("workload")
+for _name, _plan in (
+    ("nav-step", nav_step),
+    ("vla-actions", vla_actions),
+    ("llm-decode", llm_decode),
+    ("single-pass", single_pass),
+):
+    WORKLOADS.register(Workload(_name, _plan))
 
 
 def check_options(opts: WorkloadOptions, num_layers: int | None = None) -> None:
@@ -341,9 +351,10 @@ def check_options(opts: WorkloadOptions, num_layers: int | None = None) -> None:
         raise EmuError(f"--exit-probs {probs}: each in [0, 1] and summing to <= 1")
 
 
-def build_plan(name: str, model, opts: WorkloadOptions, token_us: float = 0.0) -> StepPlan:
-    """The named workload's step plan for ``model`` (a SegmentedModel)."""
-    if name not in WORKLOADS:
-        raise EmuError(f"unknown workload {name!r}; choose one of {', '.join(WORKLOADS)}")
-    check_options(opts, model.num_layers)
-    return WORKLOADS[name](model, opts, token_us=token_us)
+def build_plan(
+    name: str, model: SimModel, opts: WorkloadOptions, token_us: float = 0.0
+) -> StepPlan:
+    """The named workload's step plan for ``model``."""
+    workload = WORKLOADS.get(name)
+    check_options(opts, model.manifest.num_layers)
+    return workload.plan(model, opts, token_us=token_us)

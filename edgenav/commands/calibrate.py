@@ -48,7 +48,7 @@ def _main(args: argparse.Namespace) -> int:
     if args.refresh_graphs:
         for path in refresh_graphs():
             print(f"exported {path}")
-    from orin_emu import runtime_fit  # registers the decode points
+    from orin_emu import runtime_fit
     from orin_emu.calibration import calibration_report
 
     if args.fit_runtime:

@@ -13,15 +13,16 @@ import hashlib
 import json
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from edgenav.errors import EdgeNavError
 from edgenav.paths import cache_root
-from orin_emu.report import RunResult
+from orin_emu.formats import FORMATS
+from orin_emu.runtime import NF4_KERNELS, RUNTIMES
+from orin_emu.workload import WORKLOADS
 
-PRECISIONS = ("fp16", "w8a8", "w8a16", "w4a16", "nf4")
-WORKLOADS = ("nav-step", "vla-actions", "llm-decode", "single-pass")
-RUNTIMES = ("tensorrt", "torch-eager", "mlc")
-NF4_KERNELS = ("bnb", "fused")
+if TYPE_CHECKING:
+    from orin_emu.report import RunResult
 
 
 def _list_of(cast: type, what: str):
@@ -156,14 +157,15 @@ def inputs_echo(args: argparse.Namespace, model, mode: str) -> dict:
     echo |= {
         "power_mode": mode,
         "thermal": not args.no_thermal,
-        "model": model.manifest.get("model", "?"),
-        "precision": args.precision or model.manifest.get("precision"),  # what was priced
+        "model": model.manifest.model,
+        "precision": args.precision or model.manifest.precision,  # what was priced
     }
     return {k: list(v) if isinstance(v, tuple) else v for k, v in echo.items()}
 
 
 def run(args: argparse.Namespace) -> RunResult:
     """Build the plan and the config from parsed arguments and emulate (shared with tests)."""
+    from orin_emu.formats import get_format
     from orin_emu.profile import load_profile
     from orin_emu.runtime import get_runtime
     from orin_emu.sim import SimConfig, run_workload
@@ -175,12 +177,11 @@ def run(args: argparse.Namespace) -> RunResult:
         raise EdgeNavError("--exit-probs needs --exit-layers")
     profile = load_profile(args.profile)
     mode = profile.mode(args.power_mode)
-    runtime = get_runtime(args.runtime)
     cfg = SimConfig(
         profile=profile,
         power_mode=mode.name,
-        runtime=runtime.name,
-        precision=args.precision,
+        runtime=get_runtime(args.runtime),
+        precision=get_format(args.precision) if args.precision else None,
         nf4_kernel=args.nf4_kernel,
         cpu_load=args.cpu_load,
         ambient_c=args.ambient_c,
@@ -224,14 +225,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--precision",
-        choices=PRECISIONS,
+        choices=FORMATS.names(),
         default=None,
         help="stored weight format (default: as the graph stores it)",
     )
     p.add_argument("--profile", required=True, help="profile name (profiles/) or a .toml path")
     p.add_argument("--power-mode", default=None, help="nvpmodel mode name (default: profile's)")
-    p.add_argument("--runtime", choices=RUNTIMES, default="tensorrt")
-    p.add_argument("--workload", choices=WORKLOADS, required=True)
+    p.add_argument("--runtime", choices=RUNTIMES.names(), default="tensorrt")
+    p.add_argument("--workload", choices=WORKLOADS.names(), required=True)
     p.add_argument("--prompt-tokens", type=int, default=None)
     p.add_argument("--new-tokens", type=int, default=None)
     p.add_argument("--steps", type=int, default=100)

@@ -47,7 +47,7 @@ from edgenav.arch.llama import LlamaBackbone, LlamaForCausalLM
 from edgenav.arch.vla import PrismaticVLA
 from edgenav.errors import EdgeNavError
 from orin_emu.atomic import atomic_write
-from orin_emu.lowering import PRECISIONS  # the stored weight formats orin_emu prices
+from orin_emu.formats import FORMATS  # the stored weight formats orin_emu prices
 from orin_emu.onnx_trace import ACTIVATION_INPUTS_KEY, SEGMENT_KEY
 
 FORMAT = "orin-emu-segments/1"
@@ -401,8 +401,8 @@ def export_segments(
     vocabulary head (``model`` then needs no ``lm_head``); see the module docstring for hooks.
     """
     cfg = arch if isinstance(arch, LlamaConfig | VLAConfig) else load_arch(arch)
-    if precision not in PRECISIONS:
-        raise EdgeNavError(f"precision {precision!r} is not one of {', '.join(PRECISIONS)}")
+    if precision not in FORMATS:
+        raise EdgeNavError(f"precision {precision!r} is not one of {', '.join(FORMATS.names())}")
     n_layers = (cfg if isinstance(cfg, LlamaConfig) else cfg.text).num_hidden_layers
     bad = [e for e in exit_layers if not 1 <= e < n_layers]
     if bad:

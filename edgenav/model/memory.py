@@ -11,29 +11,11 @@ the graph's own float dtype inside graphs that already hold quantized operators.
 
 from __future__ import annotations
 
-import math
-from collections.abc import Callable
-
 from torch import nn
 
 from edgenav.model.lam import NavLAM
 from edgenav.model.variants import DECODER_LINEARS
-
-NF4_BLOCK, GPTQ_GROUP = 64, 128
-
-
-def _gptq_bytes(n: int, k: int, fb: int) -> int:
-    groups = math.ceil(k / GPTQ_GROUP)
-    return n * groups * GPTQ_GROUP // 2 + fb * n * groups + n * math.ceil(groups / 2)
-
-
-# weights kind -> bytes of one [N, K] linear given the float width fb of scales
-LINEAR_BYTES: dict[str, Callable[[int, int, int], int]] = {
-    "fp16": lambda n, k, fb: 2 * n * k,
-    "nf4": lambda n, k, fb: math.ceil(n * k / 2) + fb * math.ceil(n * k / NF4_BLOCK),
-    "gptq4": _gptq_bytes,
-    "w8a8": lambda n, k, fb: n * k + (fb + 1) * n + fb + 1,
-}
+from orin_emu.formats import get_format  # each format's bytes as its ONNX operators store it
 
 
 def _params(module: nn.Module) -> int:
@@ -56,7 +38,7 @@ def decoder_layer_bytes(layer: nn.Module, weights: str, float_bytes: int) -> int
     shapes = [tuple(m.weight.shape) for m in _decoder_linears(layer)]
     linear_params = sum(n * k for n, k in shapes)
     other_fb = 2 if weights == "fp16" else float_bytes
-    body = sum(LINEAR_BYTES[weights](n, k, float_bytes) for n, k in shapes)
+    body = sum(get_format(weights).onnx_linear_bytes(n, k, float_bytes) for n, k in shapes)
     return body + other_fb * (_params(layer) - linear_params)
 
 
@@ -78,10 +60,10 @@ def emulated_weight_bytes(export_dir) -> dict[str, int]:
     from orin_emu.segments import SegmentedModel
 
     model = SegmentedModel.load(export_dir)
-    precisions = {s["precision"] for s in model.segments}
-    measured = {p: model.weight_bytes(p) for p in precisions}
+    precisions = {s.precision for s in model.manifest.segments}
+    measured = {p: model.weight_bytes(get_format(p)) for p in precisions}
     out: dict[str, int] = {}
-    for seg in model.segments:
-        count = len(seg.get("layers", [])) or 1
-        out[seg["role"]] = out.get(seg["role"], 0) + count * measured[seg["precision"]][seg["name"]]
+    for seg in model.manifest.segments:
+        count = len(seg.layers) or 1
+        out[seg.role] = out.get(seg.role, 0) + count * measured[seg.precision][seg.name]
     return out

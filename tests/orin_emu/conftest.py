@@ -1,14 +1,18 @@
-"""A small synthetic SegmentedModel for the simulator tests (no ONNX, exact, cheap).
+"""Shared fakes of the orin_emu tests: a small synthetic model (no ONNX, exact, cheap).
 
-It answers the same questions as ``orin_emu.segments.SegmentedModel`` (segments, depth, exit
-layers, kernels per pass, weight bytes) with hand-built kernels whose costs follow the usual
-transformer formulas, so the tests can reason about expected orderings.
+``FakeModel`` implements ``orin_emu.manifest.SimModel`` as ``SegmentedModel`` does (a manifest,
+kernels per pass, weight bytes) with hand-built kernels whose costs follow the usual transformer
+formulas, so the tests can reason about expected orderings. ``fake_model`` is its factory.
 """
 
 from __future__ import annotations
 
+import pytest
+
+from orin_emu.formats import WeightFormat
 from orin_emu.ir import Kernel, TensorUse
-from orin_emu.runtime import get_runtime
+from orin_emu.manifest import Manifest, SegmentSpec
+from orin_emu.runtime import Runtime, get_runtime
 
 WEIGHT_BYTES = {"fp16": 2.0, "w8a8": 1.0, "w8a16": 1.0, "w4a16": 0.5625, "nf4": 0.5625}
 
@@ -23,6 +27,8 @@ def _t(name: str, shape: tuple[int, ...], weight: bool = False, nbytes: float = 
 class FakeModel:
     """Vision + embed + ``layers`` decoder layers (width ``d``) + exit heads + heads."""
 
+    WEIGHT_BYTES = WEIGHT_BYTES  # stored bytes per parameter, by precision
+
     def __init__(
         self,
         layers: int = 8,
@@ -31,21 +37,22 @@ class FakeModel:
         vision_tokens: int = 64,
         prompt: int = 8,
     ):
-        self.d, self.num_layers, self.exit_layers = d, layers, list(exits)
-        self.manifest = {
-            "model": "fake",
-            "num_layers": layers,
-            "exit_layers": list(exits),
-            "tokens": {"vision": vision_tokens, "prompt": prompt},
-        }
-        self.segments = [
-            {"name": "vision", "role": "vision"},
-            {"name": "embed", "role": "embed"},
-            {"name": "decoder", "role": "decoder", "layers": list(range(1, layers + 1))},
-            *({"name": f"exit_{e}", "role": "exit_head", "after_layer": e} for e in exits),
-            {"name": "final", "role": "final_head"},
-            {"name": "lm_head", "role": "lm_head"},
+        self.d = d
+        segments = [
+            SegmentSpec("vision", "vision", "vision.onnx"),
+            SegmentSpec("embed", "embed", "embed.onnx"),
+            SegmentSpec("decoder", "decoder", "decoder.onnx", layers=tuple(range(1, layers + 1))),
+            *(SegmentSpec(f"exit_{e}", "exit_head", "exit.onnx", after_layer=e) for e in exits),
+            SegmentSpec("final", "final_head", "final.onnx"),
+            SegmentSpec("lm_head", "lm_head", "lm_head.onnx"),
         ]
+        self.manifest = Manifest(
+            model="fake",
+            num_layers=layers,
+            segments=tuple(segments),
+            exit_layers=tuple(exits),
+            tokens={"vision": vision_tokens, "prompt": prompt},
+        )
         self.calls: list[tuple] = []
 
     def _gemm(self, name, seq, n, k, wb, x, seg):
@@ -79,11 +86,20 @@ class FakeModel:
             outputs=(y,),
         ), y
 
-    def kernels(self, segment, *, seq, past=0, runtime, precision=None, nf4_kernel="bnb"):
-        self.calls.append((segment, seq, past, runtime, precision))
+    def kernels(
+        self,
+        segment: str,
+        *,
+        seq: int,
+        past: int = 0,
+        runtime: Runtime,
+        precision: WeightFormat | None = None,
+        nf4_kernel: str = "bnb",
+    ) -> list[Kernel]:
+        self.calls.append((segment, seq, past, runtime.name, precision and precision.name))
         # like SegmentedModel: the runtime's FP16 roles (lm_head, except under MLC) stay FP16
-        kept = segment in get_runtime(runtime, fitted=False).fp16_roles  # name == role here
-        wb = WEIGHT_BYTES["fp16" if kept else precision or "fp16"]
+        kept = segment in runtime.fp16_roles  # name == role here
+        wb = WEIGHT_BYTES["fp16" if kept or precision is None else precision.name]
         d = self.d
         x = _t(f"{segment}.in", (1, seq, d))
         if segment == "decoder":
@@ -155,20 +171,19 @@ class FakeModel:
         k2, _ = self._gemm("head", 1, out_dim, d, wb, h, segment)
         return [k1, k2]
 
-    def weight_bytes(self, precision=None, runtime=None):
+    def weight_bytes(
+        self, precision: WeightFormat | None = None, runtime: Runtime | None = None
+    ) -> dict[str, int]:
         out = {}
-        for seg in self.segments:
-            rt = runtime or "tensorrt"  # no runtime: the default FP16 roles, as SegmentedModel
-            ks = self.kernels(seg["name"], seq=1, runtime=rt, precision=precision)
-            out[seg["name"]] = int(sum(k.weight_bytes for k in ks))
+        # no runtime: the default FP16 roles, as SegmentedModel
+        rt = runtime or get_runtime("tensorrt")
+        for seg in self.manifest.segments:
+            ks = self.kernels(seg.name, seq=1, runtime=rt, precision=precision)
+            out[seg.name] = int(sum(k.weight_bytes for k in ks))
         return out
 
 
-def test_fake_kernels_are_affine_in_past():
-    """The decoder's costs grow linearly with the KV length (what interpolation relies on)."""
-    m = FakeModel()
-    a, b, c = (m.kernels("decoder", seq=1, past=p, runtime="mlc") for p in (10, 20, 30))
-    for ka, kb, kc in zip(a, b, c, strict=True):
-        assert kb.flops - ka.flops == kc.flops - kb.flops
-        assert kb.bytes_read - ka.bytes_read == kc.bytes_read - kb.bytes_read
-    assert c[2].flops > a[2].flops
+@pytest.fixture
+def fake_model():
+    """``fake_model(**kwargs)`` -> a FakeModel (see the class for the knobs)."""
+    return FakeModel

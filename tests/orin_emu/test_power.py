@@ -150,7 +150,7 @@ def test_clock_cap_snaps_down_to_the_ladder_and_is_never_exceeded():
         th.step(0.1, 0.0)
         assert th.clock_mhz <= 1020
     assert ThermalModel(AGX, AGX.mode("MAXN"), clock_cap=1.0).clock_mhz == 1300
-    assert ThermalModel(AGX, AGX.mode("MAXN"), clock_cap=0.01).clock_mhz == 306  # lowest step
+    assert ThermalModel(AGX, AGX.mode("MAXN"), clock_cap=0.05).clock_mhz == 306  # lowest step
 
 
 def test_disabled_thermal_keeps_the_clock():
@@ -168,9 +168,10 @@ def test_shutdown_flag():
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
-        ({"ambient_c": 120.0}, "ambient_c"),
+        ({"ambient_c": 120.0}, "--ambient-c 120.0"),
         ({"cooling": "water"}, "fan, passive"),
-        ({"clock_cap": 1.5}, "clock_cap"),
+        ({"clock_cap": 1.5}, "--clock-cap 1.5"),
+        ({"clock_cap": 0.01}, "--clock-cap 0.01"),
     ],
 )
 def test_bad_thermal_options(kwargs, match):
@@ -199,7 +200,7 @@ def test_voltage_is_linear_in_clock_across_the_ladder():
 def test_kernel_energy_matches_module_dynamic_power():
     """sum(energy_j) / busy time == module power above idle for the same activity."""
     k = gemm_kernel(2048, 4096, 4096)
-    table = KernelTable.from_kernels([k])
+    table = KernelTable([k])
     clock = 918.0
     t = table.times_s(NX, SUPER, clock)
     e = table.energy_j(NX, SUPER, clock, t)[0]

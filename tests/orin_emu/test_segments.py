@@ -8,11 +8,13 @@ from pathlib import Path
 import onnx
 import pytest
 from onnx import helper
-from test_ops_graphs import F16, matmul_model, model, tiny_llama_onnx, weight
+from test_graphs import F16, matmul_model, model, tiny_llama_onnx, weight
 
 from orin_emu import segments as segments_mod
 from orin_emu.cache import DiskCache, default_dir
 from orin_emu.errors import EmuError
+from orin_emu.formats import get_format
+from orin_emu.runtime import get_runtime
 from orin_emu.segments import SegmentedModel
 
 D, F = 32, 64
@@ -70,22 +72,35 @@ def load(export_dir, tmp_path):
 
 def test_load_and_kernels(export_dir, tmp_path):
     m = load(export_dir, tmp_path)
-    assert m.num_layers == 4 and m.exit_layers == [2]
-    assert [s["name"] for s in m.segments] == ["vision", "decoder", "exit_2", "lm_head"]
-    ks = m.kernels("decoder", seq=5, past=3, runtime="tensorrt", precision="nf4")
+    assert m.manifest.num_layers == 4 and m.manifest.exit_layers == (2,)
+    assert [s.name for s in m.manifest.segments] == ["vision", "decoder", "exit_2", "lm_head"]
+    ks = m.kernels(
+        "decoder", seq=5, past=3, runtime=get_runtime("tensorrt"), precision=get_format("nf4")
+    )
     assert any(k.kind == "attention" for k in ks)
-    assert m.kernels("decoder", seq=5, past=3, runtime="tensorrt", precision="nf4") is ks
-    decode = m.kernels("decoder", seq=1, past=8, runtime="tensorrt", precision="nf4")
+    assert (
+        m.kernels(
+            "decoder", seq=5, past=3, runtime=get_runtime("tensorrt"), precision=get_format("nf4")
+        )
+        is ks
+    )
+    decode = m.kernels(
+        "decoder", seq=1, past=8, runtime=get_runtime("tensorrt"), precision=get_format("nf4")
+    )
     assert sum(k.flops for k in decode) < sum(k.flops for k in ks)
     # segments sharing one graph carry their own name
-    assert {k.segment for k in m.kernels("exit_2", seq=1, runtime="torch-eager")} == {"exit_2"}
+    assert {k.segment for k in m.kernels("exit_2", seq=1, runtime=get_runtime("torch-eager"))} == {
+        "exit_2"
+    }
     # a graph without seq/past ignores them: one trace serves every binding
-    assert m.kernels("vision", seq=1, runtime="mlc") == m.kernels("vision", seq=99, runtime="mlc")
+    assert m.kernels("vision", seq=1, runtime=get_runtime("mlc")) == m.kernels(
+        "vision", seq=99, runtime=get_runtime("mlc")
+    )
 
 
 def test_weight_bytes_per_precision(export_dir, tmp_path):
     m = load(export_dir, tmp_path)
-    fp16, nf4 = m.weight_bytes("fp16"), m.weight_bytes("nf4")
+    fp16, nf4 = m.weight_bytes(get_format("fp16")), m.weight_bytes(get_format("nf4"))
     linear = 4 * D * D + 3 * D * F
     assert fp16["decoder"] >= 2 * linear and fp16["vision"] == 8 * 3 * 16 * 2
     assert nf4["decoder"] < 0.3 * fp16["decoder"]
@@ -99,20 +114,25 @@ def test_lm_head_precision_follows_the_runtime(export_dir, tmp_path):
     m = load(export_dir, tmp_path)
 
     def head(runtime):
-        ks = m.kernels("lm_head", seq=1, runtime=runtime, precision="w4a16")
+        rt = get_runtime(runtime)
+        ks = m.kernels("lm_head", seq=1, runtime=rt, precision=get_format("w4a16"))
         return sum(k.weight_bytes for k in ks)
 
     fp16 = D * 100 * 2
     assert head("tensorrt") == head("torch-eager") == fp16
     assert head("mlc") < 0.35 * fp16
-    mlc = m.weight_bytes("w4a16", runtime="mlc")
+    mlc = m.weight_bytes(get_format("w4a16"), runtime=get_runtime("mlc"))
     assert mlc["lm_head"] == head("mlc") == mlc["exit_2"]  # same graph: the role decides
-    assert m.weight_bytes("w4a16", runtime="tensorrt") == m.weight_bytes("w4a16")
-    assert m.weight_bytes("w4a16")["lm_head"] == fp16
+    assert m.weight_bytes(get_format("w4a16"), runtime=get_runtime("tensorrt")) == m.weight_bytes(
+        get_format("w4a16")
+    )
+    assert m.weight_bytes(get_format("w4a16"))["lm_head"] == fp16
 
 
 def test_disk_cache_hit_and_corrupt_entry_rebuilt(export_dir, tmp_path, monkeypatch):
-    first = load(export_dir, tmp_path).kernels("decoder", seq=4, past=2, runtime="tensorrt")
+    first = load(export_dir, tmp_path).kernels(
+        "decoder", seq=4, past=2, runtime=get_runtime("tensorrt")
+    )
     files = list((tmp_path / "cache").rglob("*.json"))
     assert files and not list((tmp_path / "cache").rglob(".tmp-*"))
 
@@ -120,12 +140,16 @@ def test_disk_cache_hit_and_corrupt_entry_rebuilt(export_dir, tmp_path, monkeypa
         raise AssertionError("traced although cached")
 
     monkeypatch.setattr(segments_mod, "trace_onnx", no_trace)
-    again = load(export_dir, tmp_path).kernels("decoder", seq=4, past=2, runtime="tensorrt")
+    again = load(export_dir, tmp_path).kernels(
+        "decoder", seq=4, past=2, runtime=get_runtime("tensorrt")
+    )
     assert again == first
     monkeypatch.undo()
     for f in files:
         f.write_text('{"key": "trunc')
-    rebuilt = load(export_dir, tmp_path).kernels("decoder", seq=4, past=2, runtime="tensorrt")
+    rebuilt = load(export_dir, tmp_path).kernels(
+        "decoder", seq=4, past=2, runtime=get_runtime("tensorrt")
+    )
     assert rebuilt == first
     assert json.loads(files[0].read_text())["key"]  # rewritten whole
 
@@ -141,10 +165,12 @@ def test_from_onnx_single_segment(tmp_path):
     path = tmp_path / "g.onnx"
     onnx.save(matmul_model(seq_param="seq"), path)
     m = SegmentedModel.from_onnx(path, cache=DiskCache(tmp_path / "cache"))
-    assert [s["name"] for s in m.segments] == ["single"]
-    (k,) = m.kernels("single", seq=7, runtime="tensorrt")
+    assert [s.name for s in m.manifest.segments] == ["single"]
+    (k,) = m.kernels("single", seq=7, runtime=get_runtime("tensorrt"))
     assert k.gemm_mnk == (7, 16, 32) and k.weight_bytes == 32 * 16 * 2
-    (q,) = m.kernels("single", seq=7, runtime="tensorrt", precision="w4a16")
+    (q,) = m.kernels(
+        "single", seq=7, runtime=get_runtime("tensorrt"), precision=get_format("w4a16")
+    )
     assert q.weight_bytes == 32 * 16 // 2 + 16 * 2
 
 
@@ -187,13 +213,11 @@ def test_manifest_errors(export_dir, tmp_path, change, message):
 def test_bad_calls(export_dir, tmp_path):
     m = load(export_dir, tmp_path)
     with pytest.raises(EmuError, match="unknown segment 'nope'"):
-        m.kernels("nope", seq=1, runtime="tensorrt")
+        m.kernels("nope", seq=1, runtime=get_runtime("tensorrt"))
     with pytest.raises(EmuError, match="seq must be"):
-        m.kernels("decoder", seq=0, runtime="tensorrt")
-    with pytest.raises(EmuError, match="unknown runtime"):
-        m.kernels("decoder", seq=1, runtime="tvm")
-    with pytest.raises(EmuError, match="unknown runtime 'tvm'"):
-        m.weight_bytes("fp16", runtime="tvm")
+        m.kernels("decoder", seq=0, runtime=get_runtime("tensorrt"))
+    with pytest.raises(EmuError, match="unknown nf4_kernel 'magic'"):
+        m.kernels("decoder", seq=1, runtime=get_runtime("tensorrt"), nf4_kernel="magic")
     with pytest.raises(EmuError, match="manifest not found"):
         SegmentedModel.load(tmp_path / "nowhere")
     (tmp_path / "m.json").write_text("{not json")

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from onnx import helper, numpy_helper
-from test_ops_graphs import (
+from test_graphs import (
     F16,
     F32,
     attention_chain_model,
@@ -19,11 +19,13 @@ from test_ops_graphs import (
     qdq_model,
     tiny_llama_onnx,
 )
-from test_ops_graphs import weight as make_weight
+from test_graphs import weight as make_weight
 
 from orin_emu.errors import EmuError
-from orin_emu.lowering import RUNTIMES, lower, reprice_weights
+from orin_emu.formats import get_format
+from orin_emu.lowering import lower, reprice_weights
 from orin_emu.onnx_trace import stored_weight_bytes, trace_onnx
+from orin_emu.runtime import RUNTIMES, get_runtime
 
 D, F, SEQ, PAST = 32, 64, 6, 3
 
@@ -31,7 +33,7 @@ D, F, SEQ, PAST = 32, 64, 6, 3
 @pytest.fixture(scope="module")
 def llama_nodes(tmp_path_factory):
     path = tiny_llama_onnx(tmp_path_factory.mktemp("ops") / "tiny.onnx", d=D, f=F)
-    return reprice_weights(trace_onnx(path, {"seq": SEQ, "past": PAST}), "fp16")
+    return reprice_weights(trace_onnx(path, {"seq": SEQ, "past": PAST}), get_format("fp16"))
 
 
 def dram(kernels):
@@ -39,7 +41,10 @@ def dram(kernels):
 
 
 def test_tensorrt_fuses_a_llama_block(llama_nodes):
-    eager, trt = lower(llama_nodes, "torch-eager"), lower(llama_nodes, "tensorrt")
+    eager, trt = (
+        lower(llama_nodes, get_runtime("torch-eager")),
+        lower(llama_nodes, get_runtime("tensorrt")),
+    )
     priced = [n for n in llama_nodes if n.kind != "view"]
     assert len(eager) == len(priced)
     assert len(trt) < len(eager) / 2 and dram(trt) < 0.8 * dram(eager)
@@ -50,7 +55,7 @@ def test_tensorrt_fuses_a_llama_block(llama_nodes):
 
 
 def test_fused_attention_kernel(llama_nodes):
-    trt = lower(llama_nodes, "tensorrt")
+    trt = lower(llama_nodes, get_runtime("tensorrt"))
     attn = [k for k in trt if k.kind == "attention"]
     assert len(attn) == 2 and all(k.launch_class == "attention" for k in attn)
     q = SEQ * D * 2
@@ -59,12 +64,15 @@ def test_fused_attention_kernel(llama_nodes):
     assert attn[0].bytes_read == q + 2 * kv + 2 and attn[0].bytes_written == q
     scores = 4 * SEQ * (SEQ + PAST)  # heads x queries x keys
     assert attn[0].flops == 2 * 2 * SEQ * (SEQ + PAST) * D + 5 * scores + scores  # + the scale
-    eager = lower(llama_nodes, "torch-eager")
+    eager = lower(llama_nodes, get_runtime("torch-eager"))
     assert not [k for k in eager if k.kind == "attention"]
 
 
 def test_kv_concat_appends_in_place(llama_nodes):
-    trt, eager = lower(llama_nodes, "tensorrt"), lower(llama_nodes, "torch-eager")
+    trt, eager = (
+        lower(llama_nodes, get_runtime("tensorrt")),
+        lower(llama_nodes, get_runtime("torch-eager")),
+    )
     (k_trt,) = [k for k in trt if "node_cat" in k.nodes]
     (k_eager,) = [k for k in eager if "node_cat" in k.nodes]
     new, past = SEQ * D * 2, PAST * D * 2
@@ -95,16 +103,16 @@ def bnb4_nodes(m, n=48, k=64, bs=64):
 def test_nf4_bnb_strategy_splits_prefill():
     n, k = 48, 64
     packed, absmax = n * k // 2, 4 * n * k // 64
-    (gemv,) = lower(bnb4_nodes(1), "torch-eager")
+    (gemv,) = lower(bnb4_nodes(1), get_runtime("torch-eager"))
     assert gemv.weight_bytes == packed + absmax and gemv.kind == "gemm"
-    dequant, gemm = lower(bnb4_nodes(5), "torch-eager")
+    dequant, gemm = lower(bnb4_nodes(5), get_runtime("torch-eager"))
     assert dequant.kind == "dequant" and dequant.bytes_read == packed + absmax
     assert dequant.bytes_written == 2 * n * k
     assert gemm.weight_bytes == 2 * n * k and gemm.gemm_mnk == (5, n, k)
     assert gemm.flops == 2 * 5 * n * k
-    (fused,) = lower(bnb4_nodes(5), "torch-eager", nf4_kernel="fused")
+    (fused,) = lower(bnb4_nodes(5), get_runtime("torch-eager"), nf4_kernel="fused")
     assert fused.weight_bytes == packed + absmax
-    (mlc,) = lower(bnb4_nodes(5), "mlc")
+    (mlc,) = lower(bnb4_nodes(5), get_runtime("mlc"))
     assert mlc.weight_bytes == packed + absmax
 
 
@@ -112,12 +120,12 @@ def test_reprice_to_nf4_bytes_per_param():
     n, k = 256, 512  # 131072 params: 2048 blocks of 64, 8 second-level blocks of 256
     nodes = trace_onnx(matmul_model(m=4, k=k, n=n))
     params = n * k
-    (single,) = reprice_weights(nodes, "nf4", double_quant=False)
+    (single,) = reprice_weights(nodes, get_format("nf4"), double_quant=False)
     assert single.weight_bytes == params // 2 + 4 * params // 64
-    (nested,) = reprice_weights(nodes, "nf4")
+    (nested,) = reprice_weights(nodes, get_format("nf4"))
     assert nested.weight_bytes == params // 2 + params // 64 + 4 * 8
     assert 0.5 < nested.weight_bytes / params < 0.5 + 0.13 / 8
-    dequant, gemm = lower([nested], "tensorrt")
+    dequant, gemm = lower([nested], get_runtime("tensorrt"))
     assert dequant.bytes_read == nested.weight_bytes and gemm.weight_bytes == 2 * params
     assert stored_weight_bytes([nested]) == nested.weight_bytes
 
@@ -128,7 +136,9 @@ def test_reprice_to_nf4_bytes_per_param():
 )
 def test_reprice_formats(precision, per_param, extra):
     (node,) = [
-        n for n in reprice_weights(trace_onnx(matmul_model()), precision) if n.kind == "gemm"
+        n
+        for n in reprice_weights(trace_onnx(matmul_model()), get_format(precision))
+        if n.kind == "gemm"
     ]
     assert node.weight_bytes == 32 * 16 * per_param + extra
     assert node.compute_dtype == ("int8" if precision == "w8a8" else "fp16")
@@ -144,47 +154,49 @@ def test_w8a8_quantizes_activation_fused_into_producer():
         [("y", F32, [1, 8, 16])],
         [make_weight("w", (32, 16), np.float32)],
     )
-    nodes = reprice_weights(trace_onnx(m), "w8a8")
+    nodes = reprice_weights(trace_onnx(m), get_format("w8a8"))
     assert [n.kind for n in nodes] == ["elementwise", "quant", "gemm"]
-    trt = lower(nodes, "tensorrt")
+    trt = lower(nodes, get_runtime("tensorrt"))
     assert [k.kind for k in trt] == ["elementwise", "gemm"]
     assert trt[0].bytes_written == 8 * 32  # the producer writes INT8
     assert trt[1].compute_dtype == "int8" and trt[1].bytes_read == 8 * 32 + 32 * 16 + 4 * 16
-    assert len(lower(nodes, "torch-eager")) == 3
+    assert len(lower(nodes, get_runtime("torch-eager"))) == 3
 
 
 def test_prequantized_graph_is_priced_as_is():
     nodes = bnb4_nodes(5)
     for precision in ("fp16", "nf4", "w8a8"):
-        assert reprice_weights(nodes, precision)[0].weight_bytes == nodes[0].weight_bytes
+        assert (
+            reprice_weights(nodes, get_format(precision))[0].weight_bytes == nodes[0].weight_bytes
+        )
 
 
 def test_qdq_folds_into_int8_gemm():
     nodes = trace_onnx(qdq_model())
-    trt = lower(nodes, "tensorrt")
+    trt = lower(nodes, get_runtime("tensorrt"))
     assert [k.kind for k in trt] == ["elementwise", "gemm"]
     gemm = trt[1]
     assert gemm.compute_dtype == "int8" and gemm.weight_bytes == 32 * 16 + 16 * 4 + 4 + 1
     assert gemm.bytes_read - gemm.weight_bytes == 4 * 32  # the INT8 activation
-    assert len(lower(nodes, "torch-eager")) == 5
+    assert len(lower(nodes, get_runtime("torch-eager"))) == 5
 
 
 def test_attention_chain_fuses_into_one_kernel():
     nodes = trace_onnx(attention_chain_model())
-    (kernel,) = lower(nodes, "tensorrt")
+    (kernel,) = lower(nodes, get_runtime("tensorrt"))
     assert kernel.kind == "attention" and kernel.flops == sum(n.flops for n in nodes)
     assert kernel.bytes_read == (4 * 5 * 16 + 2 * 4 * 8 * 16) * 2
-    assert len(lower(nodes, "torch-eager")) == 4
+    assert len(lower(nodes, get_runtime("torch-eager"))) == 4
 
 
 def test_bad_names():
     nodes = trace_onnx(matmul_model())
     with pytest.raises(EmuError, match="unknown runtime 'onnxruntime'"):
-        lower(nodes, "onnxruntime")
+        get_runtime("onnxruntime")
     with pytest.raises(EmuError, match="unknown precision 'int3'"):
-        reprice_weights(nodes, "int3")
+        get_format("int3")
     with pytest.raises(EmuError, match="unknown nf4_kernel"):
-        lower(nodes, "tensorrt", nf4_kernel="magic")
+        lower(nodes, get_runtime("tensorrt"), nf4_kernel="magic")
 
 
 @settings(max_examples=15, deadline=None)
@@ -204,7 +216,7 @@ def test_fusion_conserves_flops_and_saves_bytes(m, k, n, n2):
         opset=21,
     )
     nodes = trace_onnx(g)
-    trt, eager = lower(nodes, "tensorrt"), lower(nodes, "torch-eager")
+    trt, eager = lower(nodes, get_runtime("tensorrt")), lower(nodes, get_runtime("torch-eager"))
     assert math.isclose(sum(x.flops for x in trt), sum(x.flops for x in eager))
     assert len(trt) == 2 and len(eager) == 4
     assert dram(eager) - dram(trt) == 4 * m * n * 2  # a, ab written and read once more each
@@ -224,7 +236,7 @@ def test_lora_adapters_stay_fp16_and_weights_keep_param_names(tmp_path):
         [("a", F16, [1, 4, 8]), ("y", F16, [1, 4, 16])],
         [make_weight("q.lora_A.weight", (32, 8)), make_weight("q.weight", (32, 16))],
     )
-    a, base = reprice_weights(trace_onnx(lora), "nf4")
+    a, base = reprice_weights(trace_onnx(lora), get_format("nf4"))
     assert a.weight_bytes == 32 * 8 * 2 and base.weight_bytes < 32 * 16
 
 
@@ -235,6 +247,8 @@ def test_nf4_split_keeps_the_bias_on_the_gemm():
         [("y", F16, [8, 16])],
         [make_weight("b", (16, 64)), make_weight("c", (16,))],
     )
-    dequant, gemm = lower(reprice_weights(trace_onnx(g), "nf4"), "tensorrt")
+    dequant, gemm = lower(
+        reprice_weights(trace_onnx(g), get_format("nf4")), get_runtime("tensorrt")
+    )
     assert dequant.bytes_read == 16 * 64 // 2 + 16 * 64 // 64 + 4
     assert gemm.weight_bytes == 2 * 16 * 64 + 16 * 2

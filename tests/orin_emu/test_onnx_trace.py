@@ -8,7 +8,7 @@ import numpy as np
 import onnx
 import pytest
 from onnx import TensorProto, helper, numpy_helper
-from test_ops_graphs import (
+from test_graphs import (
     F16,
     F32,
     attention_chain_model,

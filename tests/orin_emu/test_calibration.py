@@ -70,10 +70,9 @@ def test_range_error_is_zero_inside_and_distance_outside():
     assert cal.error_pct(20.0, 22.0) == pytest.approx(10.0)
 
 
-def test_register_point_for_end_to_end_ids(monkeypatch):
-    monkeypatch.setattr(cal, "POINTS", dict(cal.POINTS))
-    cal.register_point("tinyllama-1.1b-w4a16-decode", lambda: 135.0)
-    (row,) = cal.calibration_report(["tinyllama-1.1b-w4a16-decode"])
+def test_report_rows_for_given_predictors():
+    points = {"tinyllama-1.1b-w4a16-decode": lambda: 135.0}
+    (row,) = cal.calibration_report(points=points)
     assert row == {
         "id": "tinyllama-1.1b-w4a16-decode",
         "measured": 150.0,
@@ -82,9 +81,16 @@ def test_register_point_for_end_to_end_ids(monkeypatch):
         "unit": "tokens/s",
     }
     with pytest.raises(EmuError, match="unknown calibration point"):
-        cal.register_point("made-up-point", lambda: 1.0)
+        cal.calibration_report(points={"made-up-point": lambda: 1.0})
     with pytest.raises(EmuError, match="no predictor"):
-        cal.calibration_report(["llama-3.2-3b-w4a16-decode"])
+        cal.calibration_report(["llama-3.2-3b-w4a16-decode"], points=points)
+
+
+def test_every_calibration_point_has_one_predictor():
+    """The hardware and decode predictors together cover the calibration set, once each."""
+    ids = set(cal.predictors())
+    assert len(ids) == len(cal.HARDWARE_POINTS) + 3
+    assert {cal.split_id(i)[0] for i in ids} == set(cal.calibration_points())
 
 
 def test_write_fit_and_report_cli(tmp_path, capsys):
@@ -94,4 +100,4 @@ def test_write_fit_and_report_cli(tmp_path, capsys):
     assert not list(tmp_path.glob("*.tmp"))
     assert cal.main(["report"]) == 0
     lines = capsys.readouterr().out.splitlines()
-    assert len(lines) == len(cal.POINTS) and lines[0].startswith("dram-read-bw")
+    assert len(lines) == len(cal.predictors()) and lines[0].startswith("dram-read-bw")

@@ -5,13 +5,13 @@ from __future__ import annotations
 from dataclasses import replace
 
 import pytest
-from test_sim_fakes import WEIGHT_BYTES, FakeModel
 
+from orin_emu.formats import get_format
 from orin_emu.ir import Kernel, TensorUse
-from orin_emu.memory import activation_peak, kv_outputs
+from orin_emu.memory import activation_peak, kv_outputs, plan_memory
+from orin_emu.pricing import PassKernels
 from orin_emu.profile import load_profile
 from orin_emu.runtime import get_runtime
-from orin_emu.sim import ChunkPricer, plan_memory
 from orin_emu.workload import WorkloadOptions, build_plan
 
 
@@ -36,20 +36,19 @@ def test_liveness_frees_after_last_reader_and_carries_results():
 
 
 @pytest.mark.parametrize("precision", ["fp16", "nf4"])
-def test_peak_memory_decomposition_adds_up(precision):
+def test_peak_memory_decomposition_adds_up(precision, fake_model):
     profile = load_profile("jetson-agx-orin-64gb")
-    model = FakeModel(layers=8, d=512, exits=(2, 4, 6), vision_tokens=64, prompt=8)
+    model = fake_model(layers=8, d=512, exits=(2, 4, 6), vision_tokens=64, prompt=8)
     plan = build_plan(
         "nav-step",
         model,
         WorkloadOptions(steps=4, exit_layers=(2, 4, 6), exit_probs=(0.2, 0.2, 0.2)),
     )
-    pricer = ChunkPricer(
-        model, plan, profile, profile.mode(), get_runtime("tensorrt"), precision, "bnb"
-    )
-    mem = plan_memory(model, plan, pricer, profile)
+    setting = (get_runtime("tensorrt"), get_format(precision), "bnb")
+    kernels = PassKernels(model, plan, *setting)
+    mem = plan_memory(model, plan, *setting, profile)
     d, seq = 512, 64 + 8
-    layer_w = (3 * d * d + d * d + 4 * d * d + 4 * d * d) * WEIGHT_BYTES[precision]
+    layer_w = (3 * d * d + d * d + 4 * d * d + 4 * d * d) * model.WEIGHT_BYTES[precision]
     assert mem.weights_by_segment["decoder"] == pytest.approx(8 * layer_w, abs=16)
     assert "lm_head" not in mem.weights_by_segment  # nav-step never runs the LM head
     assert mem.kv_cache_bytes == 8 * 2 * (8 * seq * (d // 8) * 2)  # layers x (K, V)
@@ -58,30 +57,24 @@ def test_peak_memory_decomposition_adds_up(precision):
         0
         < mem.activations_bytes
         < sum(
-            t.nbytes
-            for c in plan.chunks
-            for p in c.passes
-            for k in pricer.kernels(p)
-            for t in k.outputs
+            t.nbytes for c in plan.chunks for p in c.passes for k in kernels(p) for t in k.outputs
         )
     )
     total = mem.weights_bytes + mem.activations_bytes + mem.kv_cache_bytes + mem.runtime_bytes
     assert mem.total_bytes == total and mem.fits
     small = replace(profile, dram_gb=profile.os_reserved_gb + profile.cuda_reserved_gb + 0.001)
-    assert not plan_memory(model, plan, pricer, small).fits
+    assert not plan_memory(model, plan, *setting, small).fits
 
 
-def test_kv_cache_grows_with_generated_tokens():
+def test_kv_cache_grows_with_generated_tokens(fake_model):
     profile = load_profile("jetson-agx-orin-64gb")
-    model = FakeModel()
+    model = fake_model()
     sizes = []
     for new in (4, 40):
         plan = build_plan(
             "llm-decode", model, WorkloadOptions(steps=1, prompt_tokens=16, new_tokens=new)
         )
-        pricer = ChunkPricer(
-            model, plan, profile, profile.mode(), get_runtime("mlc"), "w4a16", "bnb"
-        )
-        sizes.append(plan_memory(model, plan, pricer, profile).kv_cache_bytes)
+        mem = plan_memory(model, plan, get_runtime("mlc"), get_format("w4a16"), "bnb", profile)
+        sizes.append(mem.kv_cache_bytes)
     per_token = 8 * 2 * 8 * 64 * 2  # layers x (K, V) x heads x head_dim x fp16
     assert sizes[1] - sizes[0] == 36 * per_token

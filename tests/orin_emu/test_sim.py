@@ -8,20 +8,19 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_sim_fakes import FakeModel
 
 import orin_emu
 from orin_emu.errors import EmuError
 from orin_emu.hardware import KernelTable
+from orin_emu.memory import plan_memory
 from orin_emu.profile import load_profile
+from orin_emu.runtime import get_runtime
 from orin_emu.segments import SegmentedModel
-from orin_emu.sim import SimConfig, Simulator, emulate, plan_memory
+from orin_emu.sim import SimConfig, Simulator, emulate
 from orin_emu.workload import WorkloadOptions, build_plan
 
 EXITS = (2, 4, 6)
 PROBS = (0.3, 0.2, 0.1)
-# The calibration models' graphs (read by path: importing orin_emu.runtime_fit would register
-# the decode calibration points for every test in this process).
 DECODE_GRAPHS = Path(orin_emu.__file__).parent / "data" / "decode_graphs"
 
 
@@ -30,9 +29,9 @@ def profile():
     return load_profile("jetson-agx-orin-64gb")
 
 
-@pytest.fixture(scope="module")
-def model():
-    return FakeModel(layers=8, d=512, exits=EXITS)
+@pytest.fixture
+def model(fake_model):
+    return fake_model(layers=8, d=512, exits=EXITS)
 
 
 def nav_plan(model, steps=200, seed=0, probs=PROBS):
@@ -78,8 +77,8 @@ def test_hot_ambient_throttles(model, profile):
     assert max(t for _, t, _ in hot.timeline) > fast.thermal.trip_c
 
 
-def test_clock_cap_slows_compute_bound_steps(profile):
-    big = FakeModel(layers=4, d=2048, exits=(1, 2, 3), vision_tokens=512, prompt=64)
+def test_clock_cap_slows_compute_bound_steps(profile, fake_model):
+    big = fake_model(layers=4, d=2048, exits=(1, 2, 3), vision_tokens=512, prompt=64)
     plan = build_plan(
         "nav-step", big, WorkloadOptions(steps=20, exit_layers=(1, 2, 3), exit_probs=(0, 0, 0))
     )
@@ -127,7 +126,7 @@ def test_eager_starves_gpu_when_cpu_is_slow(model, profile):
             profile=profile, power_mode="15W", runtime="torch-eager", thermal=False, jitter=0.0
         ),
     )
-    units = sim.pricer.units(1, sim.clock, 1.0)
+    units = sim.pricer.units(1, sim.state.clock_mhz, 1.0)
     assert units.cpu_s.sum() > units.gpu_s.sum()  # the host is the bottleneck ...
     assert units.finish_s(1.0) == pytest.approx(
         units.host_s + units.cpu_s.sum() + units.gpu_s[-1], rel=1e-9
@@ -145,7 +144,9 @@ def test_trace_is_valid_chrome_json(model, profile, tmp_path):
     expected = sum(
         sum(
             k.kind != "view"
-            for k in model.kernels(p.segment, seq=p.seq, past=p.past, runtime="tensorrt")
+            for k in model.kernels(
+                p.segment, seq=p.seq, past=p.past, runtime=get_runtime("tensorrt")
+            )
         )
         for i in route
         for p in plan.chunks[i].passes
@@ -174,10 +175,10 @@ def test_long_decode_interpolation_matches_exact_pricing(model, profile):
     sim = Simulator(model, plan, SimConfig(profile=profile, runtime="mlc", thermal=False))
     chunk = plan.chunks[7]
     p = chunk.passes[1]
-    exact = KernelTable.from_kernels(
-        model.kernels(p.segment, seq=p.seq, past=p.past, runtime="mlc")
+    exact = KernelTable(
+        model.kernels(p.segment, seq=p.seq, past=p.past, runtime=get_runtime("mlc"))
     )
-    mixed = KernelTable.from_kernels(sim.pricer.kernels(p))
+    mixed = KernelTable(sim.pricer.kernels(p))
     mode = profile.mode()
     np.testing.assert_allclose(
         mixed.times_s(profile, mode, 1300.0), exact.times_s(profile, mode, 1300.0), rtol=1e-9
@@ -210,7 +211,8 @@ def test_mlc_stores_lm_head_in_the_precision(profile):
         cfg = SimConfig(profile=profile, runtime=runtime, precision="w4a16", thermal=False)
         pricer = Simulator(model, plan, cfg).pricer
         weights[runtime] = sum(k.weight_bytes for k in pricer.kernels(head))
-        memory[runtime] = plan_memory(model, plan, pricer, profile).weights_by_segment[head.segment]
+        mem = plan_memory(model, plan, cfg.runtime, cfg.precision, cfg.nf4_kernel, profile)
+        memory[runtime] = mem.weights_by_segment[head.segment]
     assert weights["tensorrt"] > 2 * 32000 * 2048  # vocab x hidden, FP16
     assert weights["mlc"] < 0.35 * weights["tensorrt"]
     assert memory == weights  # memory stores lm_head as the kernels read it

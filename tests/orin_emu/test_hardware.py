@@ -18,7 +18,7 @@ MAXN = AGX.mode("MAXN")
 
 
 def times(kernels, clock=1300.0, share=1.0, profile=AGX, mode=MAXN):
-    return KernelTable.from_kernels(kernels).times_s(profile, mode, clock, share)
+    return KernelTable(kernels).times_s(profile, mode, clock, share)
 
 
 def test_gemv_is_memory_bound_and_scales_with_bytes():
@@ -55,7 +55,7 @@ def test_dram_share_half_doubles_memory_bound_time():
 
 
 def compute_s(kernels, clock=1300.0, mode=MAXN):
-    return KernelTable.from_kernels(kernels).components_s(AGX, mode, clock)[1]
+    return KernelTable(kernels).components_s(AGX, mode, clock)[1]
 
 
 def test_wave_quantisation_over_sms():
@@ -106,14 +106,14 @@ def test_l2_reuse_for_small_producer_consumer_activations():
 
 def test_unknown_dtype_or_launch_class_is_an_error():
     with pytest.raises(EmuError, match="kernel 'x'.*compute_dtype 'fp8'"):
-        KernelTable.from_kernels([Kernel("x", "gemm", 1, 1, 1, 0, compute_dtype="fp8")])
+        KernelTable([Kernel("x", "gemm", 1, 1, 1, 0, compute_dtype="fp8")])
     with pytest.raises(EmuError, match="launch_class"):
-        KernelTable.from_kernels([Kernel("x", "gemm", 1, 1, 1, 0, launch_class="huge")])
+        KernelTable([Kernel("x", "gemm", 1, 1, 1, 0, launch_class="huge")])
 
 
 def test_energy_scales_with_flops_and_voltage():
     k = gemm_kernel(4096, 4096, 4096)
-    table = KernelTable.from_kernels([k, gemm_kernel(4096, 4096, 8192)])
+    table = KernelTable([k, gemm_kernel(4096, 4096, 8192)])
     t = table.times_s(AGX, MAXN, 1300.0)
     e = table.energy_j(AGX, MAXN, 1300.0, t)
     assert e[1] / e[0] == pytest.approx(2.0, rel=0.02)
@@ -131,7 +131,7 @@ def test_energy_scales_with_flops_and_voltage():
     f_lo=st.floats(306, 1299),
 )
 def test_time_is_positive_and_never_faster_at_lower_clock(m, n, k, f_lo):
-    table = KernelTable.from_kernels([gemm_kernel(m, n, k)])
+    table = KernelTable([gemm_kernel(m, n, k)])
     hi, lo = table.times_s(AGX, MAXN, 1300.0)[0], table.times_s(AGX, MAXN, f_lo)[0]
     assert 0 < hi <= lo * (1 + 1e-12)
 

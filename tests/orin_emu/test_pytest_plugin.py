@@ -8,12 +8,14 @@ import orin_emu.sim  # noqa: F401  (import numpy/simpy once: pytester's inline r
 
 pytest_plugins = ["pytester"]
 
+FAKES = str(Path(__file__).with_name("conftest.py"))  # the shared FakeModel, loaded by path
 HEADER = f"""
-import sys
-sys.path.insert(0, {str(Path(__file__).parent)!r})
+import importlib.util
 import pytest
-from test_sim_fakes import FakeModel
-MODEL = FakeModel(layers=8, exits=(2, 4, 6))
+spec = importlib.util.spec_from_file_location("fakes", {FAKES!r})
+fakes = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(fakes)
+MODEL = fakes.FakeModel(layers=8, exits=(2, 4, 6))
 OPTS = dict(steps=50, exit_layers=(2, 4, 6), exit_probs=(0.5, 0.2, 0.1), thermal=False)
 """
 

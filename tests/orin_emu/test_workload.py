@@ -4,18 +4,20 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_sim_fakes import FakeModel
 
 from orin_emu.errors import EmuError
 from orin_emu.workload import WorkloadOptions, build_plan, read_depth_trace
 
-MODEL = FakeModel(layers=8, exits=(2, 4, 6))
+
+@pytest.fixture
+def model(fake_model):
+    return fake_model(layers=8, exits=(2, 4, 6))
 
 
-def test_nav_step_chunks_end_at_exits_and_heads():
+def test_nav_step_chunks_end_at_exits_and_heads(model):
     plan = build_plan(
         "nav-step",
-        MODEL,
+        model,
         WorkloadOptions(steps=10, exit_layers=(2, 4, 6), exit_probs=(0.1, 0.1, 0.1)),
     )
     assert len(plan.chunks) == 4 and plan.route_layers == (2, 4, 6, 8)
@@ -26,10 +28,10 @@ def test_nav_step_chunks_end_at_exits_and_heads():
     assert plan.routes[1] == (0, 1)
 
 
-def test_depth_trace_drives_the_routes(tmp_path):
+def test_depth_trace_drives_the_routes(model, tmp_path):
     trace = tmp_path / "depth.txt"
     trace.write_text("2\n8\n# a comment\n\n4\n6\n")
-    plan = build_plan("nav-step", MODEL, WorkloadOptions(steps=6, depth_trace=str(trace)))
+    plan = build_plan("nav-step", model, WorkloadOptions(steps=6, depth_trace=str(trace)))
     assert list(np.asarray(plan.route_layers)[plan.step_routes]) == [2, 8, 4, 6, 2, 8]
 
 
@@ -45,13 +47,13 @@ def test_malformed_depth_trace_is_one_line(tmp_path, text, where):
     assert "\n" not in str(err.value)
 
 
-def test_depth_trace_layer_that_is_no_exit(tmp_path):
+def test_depth_trace_layer_that_is_no_exit(model, tmp_path):
     trace = tmp_path / "depth.txt"
     trace.write_text("3\n")
     with pytest.raises(EmuError, match=r"exit layer\(s\) \[3\]"):
         build_plan(
             "nav-step",
-            MODEL,
+            model,
             WorkloadOptions(steps=2, depth_trace=str(trace), exit_layers=(2, 4, 6)),
         )
 
@@ -69,20 +71,20 @@ def test_depth_trace_layer_that_is_no_exit(tmp_path):
         (dict(exit_layers=(3,), exit_probs=(0.2,)), "no exit head after layer 3"),
     ],
 )
-def test_bad_options(opts, match):
+def test_bad_options(model, opts, match):
     with pytest.raises(EmuError, match=match):
-        build_plan("nav-step", MODEL, WorkloadOptions(**opts))
+        build_plan("nav-step", model, WorkloadOptions(**opts))
 
 
-def test_unknown_workload_and_exits_on_decode():
+def test_unknown_workload_and_exits_on_decode(model):
     with pytest.raises(EmuError, match="unknown workload 'chat'"):
-        build_plan("chat", MODEL, WorkloadOptions())
+        build_plan("chat", model, WorkloadOptions())
     with pytest.raises(EmuError, match="apply to nav-step"):
-        build_plan("llm-decode", MODEL, WorkloadOptions(exit_layers=(2,), exit_probs=(0.5,)))
+        build_plan("llm-decode", model, WorkloadOptions(exit_layers=(2,), exit_probs=(0.5,)))
 
 
-def test_decode_plan_grows_the_cache():
-    plan = build_plan("llm-decode", MODEL, WorkloadOptions(steps=1, prompt_tokens=10, new_tokens=5))
+def test_decode_plan_grows_the_cache(model):
+    plan = build_plan("llm-decode", model, WorkloadOptions(steps=1, prompt_tokens=10, new_tokens=5))
     assert [c.decode_tokens for c in plan.chunks] == [0, 1, 1, 1, 1]
     assert [c.passes[1].past for c in plan.chunks[1:]] == [10, 11, 12, 13]
     assert plan.chunks[0].prefill_tokens == 10

@@ -1,4 +1,4 @@
-"""Small ONNX graphs for the OPS tests, built with onnx.helper (shared by tests/test_ops_*.py)."""
+"""Small ONNX graphs for the orin_emu tests, built with onnx.helper (shared by their modules)."""
 
 from __future__ import annotations
 
