@@ -1,4 +1,8 @@
-"""Operator registry: (domain, op_type) -> cost function giving kind, FLOPs and DRAM reads.
+"""Operator registry: (domain, op_type) -> an ``OpCost`` entry giving kind, FLOPs and DRAM reads.
+
+An operator is added by one decorated cost function, here or in the caller's own module
+(``@ops.register("MaxPool")``), as ONNX's reference evaluator takes ``new_ops``: nothing else
+changes. An op that no shape inference knows brings its output shape too (``output_shape=``).
 
 nn-Meter's lesson is that each operator knows its own shape and its own cost; the trace builder
 (``onnx_trace``) hands a cost function a :class:`NodeView` whose tensors already carry exact
@@ -53,14 +57,30 @@ class Cost:
 
 
 CostFn = Callable[[NodeView], Cost]
-REGISTRY: dict[tuple[str, str], CostFn] = {}
+ShapeFn = Callable[[tuple[int, ...], dict[str, Any]], tuple[int, ...]]
 
 
-def register(*op_types: str, domains: Sequence[str] = ("",)) -> Callable[[CostFn], CostFn]:
+@dataclass(frozen=True)
+class OpCost:
+    """How one operator is priced: its cost function, and its output shape from the first
+    input's shape and the attributes where neither onnx nor ORT's symbolic inference knows it."""
+
+    cost: CostFn
+    output_shape: ShapeFn | None = None
+
+
+REGISTRY: dict[tuple[str, str], OpCost] = {}
+
+
+def register(
+    *op_types: str, domains: Sequence[str] = ("",), output_shape: ShapeFn | None = None
+) -> Callable[[CostFn], CostFn]:
+    """Decorator: price ``op_types`` (in each of ``domains``) with the decorated function."""
+
     def deco(fn: CostFn) -> CostFn:
         for domain in domains:
             for op in op_types:
-                REGISTRY[(domain, op)] = fn
+                REGISTRY[(normalize_domain(domain), op)] = OpCost(fn, output_shape)
         return fn
 
     return deco
@@ -71,11 +91,17 @@ def normalize_domain(domain: str) -> str:
 
 
 def lookup(op_type: str, domain: str, node_name: str) -> CostFn:
-    fn = REGISTRY.get((normalize_domain(domain), op_type))
-    if fn is None:
+    entry = REGISTRY.get((normalize_domain(domain), op_type))
+    if entry is None:
         where = f"{domain}::{op_type}" if domain else op_type
         raise EmuError(f"cannot price op {where} at node '{node_name}': no cost function for it")
-    return fn
+    return entry.cost
+
+
+def output_shape_rule(op_type: str, domain: str) -> ShapeFn | None:
+    """The registered output-shape rule of an op (None: shape inference knows it)."""
+    entry = REGISTRY.get((normalize_domain(domain), op_type))
+    return entry.output_shape if entry is not None else None
 
 
 def numel(t: TensorUse | None) -> int:
@@ -252,21 +278,16 @@ def _gemm(node: NodeView) -> Cost:
     return _gemm_cost(node, k, n, None, float(bias))
 
 
-@register("MatMulBnb4", "MatMulNBits", domains=(MS,))
-def _matmul_4bit(node: NodeView) -> Cost:
-    """Weight-only quantized GEMM: FP16 math on dequantized weights; packed bytes come from B."""
-    return _gemm_cost(node, int(node.attrs["K"]), int(node.attrs["N"]), "fp16")
-
-
 def bnb4_output_shape(a_shape: tuple[int, ...], attrs: dict[str, Any]) -> tuple[int, ...]:
     """MatMulBnb4 output shape: neither onnx nor ORT's symbolic inference knows this op."""
     return (*a_shape[:-1], int(attrs["N"]))
 
 
-# (domain, op_type) -> output shape from the first input's shape, for ops no inference knows
-OUTPUT_SHAPES: dict[tuple[str, str], Callable[[tuple[int, ...], dict[str, Any]], tuple]] = {
-    (MS, "MatMulBnb4"): bnb4_output_shape,
-}
+@register("MatMulBnb4", domains=(MS,), output_shape=bnb4_output_shape)
+@register("MatMulNBits", domains=(MS,))
+def _matmul_4bit(node: NodeView) -> Cost:
+    """Weight-only quantized GEMM: FP16 math on dequantized weights; packed bytes come from B."""
+    return _gemm_cost(node, int(node.attrs["K"]), int(node.attrs["N"]), "fp16")
 
 
 @register("Conv", "ConvTranspose")
