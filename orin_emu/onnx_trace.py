@@ -36,8 +36,10 @@ model's ``orin_emu.segment`` metadata, else the ``segment`` argument.
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import math
 import re
+from functools import cache
 from pathlib import Path
 
 import numpy as np
@@ -312,10 +314,10 @@ def infer_shapes(proto: onnx.ModelProto, label: str) -> tuple[onnx.ModelProto, d
 
 
 def _apply_known_shapes(proto: onnx.ModelProto, shapes: dict) -> bool:
-    """Shape the outputs of ops only ``ops.OUTPUT_SHAPES`` knows; True if any was added."""
+    """Shape the outputs of ops only their registry entry knows; True if any was added."""
     added = False
     for node in proto.graph.node:
-        rule = ops.OUTPUT_SHAPES.get((ops.normalize_domain(node.domain), node.op_type))
+        rule = ops.output_shape_rule(node.op_type, node.domain)
         if rule is None or node.output[0] in shapes or node.input[0] not in shapes:
             continue
         a_shape, dtype = shapes[node.input[0]]
@@ -351,12 +353,23 @@ def _constants_as_tensors(proto: onnx.ModelProto) -> None:
         node.attribute.append(onnx.helper.make_attribute("value", tensor))
 
 
-def _symbolic_infer(proto: onnx.ModelProto, label: str) -> onnx.ModelProto:
-    from onnxruntime.tools.symbolic_shape_infer import SymbolicShapeInference
+@cache
+def _symbolic_shape_inference() -> type:
+    """ORT's SymbolicShapeInference, loaded from its own file: importing it the usual way runs
+    ``onnxruntime.tools/__init__.py``, which imports torch whenever it is installed (for PyTorch
+    helpers the emulator never uses), and the emulator stays torch-free."""
+    origin = importlib.util.find_spec("onnxruntime").origin
+    path = Path(origin).parent / "tools" / "symbolic_shape_infer.py"
+    spec = importlib.util.spec_from_file_location("orin_emu._ort_symbolic_shape_infer", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.SymbolicShapeInference
 
+
+def _symbolic_infer(proto: onnx.ModelProto, label: str) -> onnx.ModelProto:
     _constants_as_tensors(proto)
     try:
-        out = SymbolicShapeInference.infer_shapes(proto, auto_merge=True)
+        out = _symbolic_shape_inference().infer_shapes(proto, auto_merge=True)
     except Exception as exc:  # ORT raises bare Exceptions for unsupported graphs
         raise EmuError(f"symbolic shape inference failed on {label}: {exc}") from None
     return out if out is not None else proto
