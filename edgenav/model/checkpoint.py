@@ -1,4 +1,4 @@
-"""Checkpoints as safetensors (no pickle code runs on load); ``.pt`` only via weights_only=True."""
+"""Float checkpoints: load weights that match the model exactly (file IO: ``weights_io``)."""
 
 from __future__ import annotations
 
@@ -6,34 +6,12 @@ from collections.abc import Callable
 from pathlib import Path
 
 import torch
-from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
 from torch import nn
 
 from edgenav.errors import EdgeNavError
-from orin_emu.atomic import atomic_path
+from edgenav.weights_io import read_state, save_checkpoint
 
-
-def save_checkpoint(model: nn.Module, path: str | Path, metadata: dict[str, str] | None = None):
-    """Write the state dict atomically (temp file + os.replace): a crash leaves the old file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    state = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
-    with atomic_path(path) as tmp:
-        save_file(state, tmp, metadata=metadata)
-    return path
-
-
-def read_state(path: str | Path) -> dict[str, torch.Tensor]:
-    path = Path(path)
-    if not path.is_file():
-        raise EdgeNavError(f"checkpoint {path} does not exist")
-    try:
-        if path.suffix in (".pt", ".pth", ".bin"):
-            return torch.load(path, map_location="cpu", weights_only=True)
-        return load_file(path)
-    except (SafetensorError, RuntimeError, OSError, ValueError) as err:
-        raise EdgeNavError(f"checkpoint {path} is not a readable weights file: {err}") from None
+__all__ = ["load_checkpoint", "load_state", "read_state", "save_checkpoint"]
 
 
 def load_checkpoint(model: nn.Module, path: str | Path) -> nn.Module:

@@ -18,6 +18,7 @@ from edgenav.quant.int8 import (
     quantize_weight_int8,
 )
 from edgenav.quant.lora import add_lora, lora_layers, merge_lora
+from edgenav.quant.modules import replace_module, select_linears
 from edgenav.quant.nf4 import (
     NF4_CODE,
     NF4Weight,
@@ -26,8 +27,6 @@ from edgenav.quant.nf4 import (
     nf4_stored_bytes,
     nf4_weight,
     quantize_model_nf4,
-    replace_module,
-    select_linears,
 )
 from edgenav.quant.onnx_ops import ONNX_SCHEMES, map_folded_weights, quantize_onnx_linears
 from edgenav.quant.views import (

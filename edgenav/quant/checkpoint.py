@@ -13,11 +13,11 @@ from safetensors import SafetensorError, safe_open
 from torch import nn
 
 from edgenav.errors import EdgeNavError
-from edgenav.model.checkpoint import read_state, save_checkpoint
 from edgenav.quant.gptq import GPTQLinear
 from edgenav.quant.int8 import QuantLinear
 from edgenav.quant.lora import add_lora, lora_layers
-from edgenav.quant.nf4 import replace_module
+from edgenav.quant.modules import replace_module
+from edgenav.weights_io import read_state, save_checkpoint
 
 META_KEY = "edgenav.quant"
 

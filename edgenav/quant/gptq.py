@@ -24,7 +24,7 @@ from torch.nn import functional as F
 from tqdm import tqdm
 
 from edgenav.errors import EdgeNavError
-from edgenav.quant.nf4 import replace_module, select_linears
+from edgenav.quant.modules import replace_module, select_linears
 
 BITS = 4
 MAXQ = 2**BITS - 1

@@ -26,7 +26,7 @@ from torch import nn
 from tqdm import tqdm
 
 from edgenav.errors import EdgeNavError
-from edgenav.quant.nf4 import replace_module, select_linears
+from edgenav.quant.modules import replace_module, select_linears
 
 QMAX = 127
 HIST_BINS = 2048

@@ -14,7 +14,7 @@ from peft.tuners.lora import LoraLayer
 from torch import nn
 
 from edgenav.errors import EdgeNavError
-from edgenav.quant.nf4 import replace_module
+from edgenav.quant.modules import replace_module
 
 
 def add_lora(

@@ -19,6 +19,7 @@ import torch
 from torch import nn
 
 from edgenav.errors import EdgeNavError
+from edgenav.quant.modules import replace_module, select_linears
 
 # QLoRA's NormalFloat-4 codebook, index 0..15 (bitsandbytes `get_4bit_type("nf4")`).
 NF4_CODE = (
@@ -28,37 +29,6 @@ NF4_CODE = (
     0.44070982933044434, 0.5626170039176941, 0.7229568362236023, 1.0,
 )  # fmt: skip
 NESTED_BLOCKSIZE = 256  # bitsandbytes' fixed block for double-quantizing absmax
-
-
-def select_linears(
-    model: nn.Module, targets: Iterable[str] | None = None, skip: Iterable[str] = ()
-) -> list[tuple[str, nn.Linear]]:
-    """(qualified name, module) of every plain nn.Linear to quantize.
-
-    `targets`: leaf names (e.g. "q_proj") or qualified names to include, None = all linears;
-    `skip`: leaf names or qualified-name prefixes to leave in float (heads, exit MLPs).
-    """
-    targets = None if targets is None else set(targets)
-    skip = tuple(skip)
-    chosen = []
-    for name, mod in model.named_modules():
-        if type(mod) is not nn.Linear:
-            continue
-        leaf = name.rsplit(".", 1)[-1]
-        if targets is not None and leaf not in targets and name not in targets:
-            continue
-        if leaf in skip or any(name == s or name.startswith(s + ".") for s in skip):
-            continue
-        chosen.append((name, mod))
-    return chosen
-
-
-def replace_module(model: nn.Module, name: str, new: nn.Module) -> None:
-    """Put `new` at qualified `name` inside `model`, in the train/eval mode of the old one."""
-    parent_name, _, leaf = name.rpartition(".")
-    parent = model.get_submodule(parent_name) if parent_name else model
-    new.train(getattr(parent, leaf).training)
-    setattr(parent, leaf, new)
 
 
 def nf4_linear(

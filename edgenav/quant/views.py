@@ -19,7 +19,8 @@ from torch import nn
 from edgenav.errors import EdgeNavError
 from edgenav.quant.gptq import GPTQLinear, gptq_stored_bytes
 from edgenav.quant.int8 import QuantLinear, int8_stored_bytes
-from edgenav.quant.nf4 import nf4_stored_bytes, nf4_weight, replace_module
+from edgenav.quant.modules import replace_module
+from edgenav.quant.nf4 import nf4_stored_bytes, nf4_weight
 
 # module type -> function giving its quantized weight (NF4Weight, GPTQWeight, Int8Weight)
 WEIGHT_READERS: dict[type, Callable[[nn.Module], object]] = {
@@ -46,10 +47,6 @@ def stored_bytes(scheme: str, n: int, k: int, **options) -> int:
     if scheme not in STORED_BYTES:
         raise EdgeNavError(f"stored_bytes: unknown scheme {scheme!r} (known: {list(STORED_BYTES)})")
     return STORED_BYTES[scheme](n, k, **options)
-
-
-def register_reader(cls: type, reader: Callable[[nn.Module], object]) -> None:
-    WEIGHT_READERS[cls] = reader
 
 
 def _reader(mod: nn.Module):
