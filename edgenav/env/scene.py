@@ -41,7 +41,7 @@ from orin_emu.atomic import atomic_path
 
 CELL_M = 0.05
 AGENT_RADIUS_M = 0.18
-ERODED_RADIUS_M = 0.20  # Habitat erodes the navmesh by ceil(radius / cell) cells
+ERODED_RADIUS_M = math.ceil(AGENT_RADIUS_M / CELL_M) * CELL_M  # Habitat: ceil(radius/cell) cells
 AGENT_HEIGHT_M = 0.88
 CAMERA_HEIGHT_M = 0.88
 FORWARD_STEP_M = 0.25
