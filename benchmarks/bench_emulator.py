@@ -30,7 +30,7 @@ def build_from_scratch(tmp: Path):
     """Export + trace + lower everything nav-step needs, with empty caches; returns model, times."""
     os.environ["EDGENAV_CACHE"] = str(tmp / "edgenav")
     os.environ["ORIN_EMU_CACHE"] = str(tmp / "orin_emu")
-    from edgenav.commands.emulate import export_arch
+    from edgenav.model.arch_export import export_arch
     from orin_emu.profile import load_profile
     from orin_emu.runtime import get_runtime
     from orin_emu.segments import SegmentedModel

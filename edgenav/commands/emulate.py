@@ -1,22 +1,19 @@
 """``edgenav emulate``: run a model on an emulated Jetson and report latency, memory and energy.
 
-``--arch`` exports the architecture's segment graphs without weights (meta device) into a cache
-folder keyed by the export's content hash ($EDGENAV_CACHE or ~/.cache/edgenav), adding the
-EdgeNav-QE action heads (exit heads after ``--exit-layers`` and the final head) that nav-step
-needs; ``--onnx`` emulates any single graph. orin_emu does the rest from the ONNX files alone.
+``--arch`` exports the architecture's segment graphs without weights with the action heads
+nav-step needs (``edgenav.export.arch.export_arch``, cached by content; a warm cache imports no
+torch); ``--onnx`` emulates any single graph or an export's folder. orin_emu does the rest from
+the ONNX files alone.
 """
 
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
-from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from edgenav.errors import EdgeNavError
-from edgenav.paths import cache_root
 from orin_emu.formats import FORMATS
 from orin_emu.runtime import NF4_KERNELS, RUNTIMES
 from orin_emu.workload import WORKLOADS
@@ -43,46 +40,6 @@ _int_list = _list_of(int, "integers")
 _float_list = _list_of(float, "numbers")
 
 
-def _action_heads(exit_layers: tuple[int, ...]):
-    """Export hook: one exit head per exit layer (one shared graph) and the final head."""
-    from edgenav.arch.llama import RMSNorm
-    from edgenav.export import Segment
-    from edgenav.model.exits import ActionHead
-
-    def segments(ctx) -> list[Segment]:
-        d = ctx.text.hidden_size
-        with ctx.device:
-            head = ActionHead(d, RMSNorm(d, ctx.text.rms_norm_eps)).to(ctx.dtype)
-            final = ActionHead(d, ctx.backbone.norm).to(ctx.dtype)
-        example = {"last_hidden": ctx.tensor(1, d)}
-        out = [
-            Segment(
-                f"exit_{layer}",
-                "exit_head",
-                head if i == 0 else None,
-                dict(example),
-                ("logits",),
-                fields={"after_layer": layer},
-                onnx="exit_head.onnx",
-            )
-            for i, layer in enumerate(exit_layers)
-        ]
-        return [*out, Segment("final", "final_head", final, dict(example), ("logits",))]
-
-    return segments
-
-
-def _check_exits(exit_layers: Sequence[int], cfg) -> tuple[int, ...]:
-    depth = (getattr(cfg, "text", None) or cfg).num_hidden_layers
-    exits = tuple(sorted({int(v) for v in exit_layers}))
-    if exits and not (1 <= exits[0] and exits[-1] < depth):
-        raise EdgeNavError(
-            f"--exit-layers {list(exits)}: exit layers must be inside {cfg.name}'s depth "
-            f"(1..{depth - 1})"
-        )
-    return exits
-
-
 def _exit_layers(args: argparse.Namespace) -> tuple[int, ...]:
     """Exit heads to export: --exit-layers, else the exits a --depth-trace visits."""
     from edgenav.arch.config import load_arch
@@ -95,31 +52,6 @@ def _exit_layers(args: argparse.Namespace) -> tuple[int, ...]:
     return tuple(sorted({int(v) for v in read_depth_trace(args.depth_trace, depth)} - {depth}))
 
 
-def export_arch(arch: str, exit_layers: Sequence[int] = ()) -> Path:
-    """Weightless segment export of ``arch`` with action heads after ``exit_layers``, cached
-    by content (the CLI's ``--arch`` path; also the way in from notebooks and benchmarks)."""
-    from edgenav.arch.config import load_arch, to_dict
-    from edgenav.export import export_segments
-
-    cfg = load_arch(arch)
-    exits = _check_exits(exit_layers, cfg)
-    key = json.dumps(
-        {"arch": to_dict(cfg), "exits": list(exits), "heads": "action/1"},
-        sort_keys=True,
-        default=str,
-    )
-    digest = hashlib.sha256(key.encode()).hexdigest()[:16]
-    out = cache_root() / "segments" / f"{cfg.name}-{digest}"
-    return export_segments(
-        cfg,
-        out,
-        weightless=True,
-        exit_layers=exits,
-        extra_segments=_action_heads(exits),
-        cache_key=digest,
-    )
-
-
 def load_model(args: argparse.Namespace):
     from orin_emu.segments import SegmentedModel
 
@@ -128,6 +60,8 @@ def load_model(args: argparse.Namespace):
         if path.is_dir() or path.name == "manifest.json":
             return SegmentedModel.load(path)
         return SegmentedModel.from_onnx(path)
+    from edgenav.model.arch_export import export_arch
+
     return SegmentedModel.load(export_arch(args.arch, _exit_layers(args)))
 
 

@@ -28,7 +28,6 @@ exporter code (a content hash kept next to the manifest); with hooks or a given 
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import logging
 import tempfile
@@ -42,19 +41,23 @@ import torch
 from torch import Tensor, nn
 from tqdm import tqdm
 
-from edgenav.arch.config import ArchConfig, LlamaConfig, VLAConfig, load_arch, to_dict
+from edgenav.arch.config import ArchConfig, LlamaConfig, VLAConfig, load_arch
 from edgenav.arch.llama import LlamaBackbone, LlamaForCausalLM
 from edgenav.arch.vla import PrismaticVLA
 from edgenav.errors import EdgeNavError
+from edgenav.export.options import (
+    KEY_FILE,
+    ExportOptions,
+    export_key,
+    export_tokens,
+    is_cached,
+    text_config,
+)
 from orin_emu.atomic import atomic_write
-from orin_emu.formats import FORMATS  # the stored weight formats orin_emu prices
+from orin_emu.manifest import Manifest, SegmentSpec
 from orin_emu.onnx_trace import ACTIVATION_INPUTS_KEY, SEGMENT_KEY
 
-FORMAT = "orin-emu-segments/1"
-DEFAULT_PROMPT = {"vla": 24, "llm": 128}  # example prompt lengths (the emulator rebinds seq)
 EXAMPLE_PAST = 4  # traced cache length; not 0/1, which torch.export would specialise on
-KEY_FILE = ".export-key"
-_CODE = [Path(__file__), *Path(__file__).resolve().parents[1].joinpath("arch").glob("*.py")]
 
 
 @dataclass
@@ -336,23 +339,6 @@ def _param_count(module: nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())  # parameters() yields tied weights once
 
 
-def _export_key(cfg: ArchConfig, options: dict) -> str:
-    code = hashlib.sha256(b"".join(p.read_bytes() for p in sorted(_CODE)))
-    blob = json.dumps({"config": to_dict(cfg), "options": options, "torch": torch.__version__,
-                       "code": code.hexdigest()}, sort_keys=True, default=str)  # fmt: skip
-    return hashlib.sha256(blob.encode()).hexdigest()
-
-
-def _is_cached(out: Path, key: str) -> bool:
-    try:
-        manifest = json.loads((out / "manifest.json").read_text())
-        held = (out / KEY_FILE).read_text().strip()
-    except (FileNotFoundError, json.JSONDecodeError):
-        return False
-    files = {s["onnx"] for s in manifest.get("segments", [])}
-    return held == key and all((out / f).is_file() for f in files)
-
-
 def _build_model(cfg: ArchConfig, weightless: bool, dtype: torch.dtype, seed: int) -> nn.Module:
     cls = PrismaticVLA if isinstance(cfg, VLAConfig) else LlamaForCausalLM
     if weightless:
@@ -363,92 +349,58 @@ def _build_model(cfg: ArchConfig, weightless: bool, dtype: torch.dtype, seed: in
         return cls(cfg).to(dtype)
 
 
-def _tokens(cfg: ArchConfig, tokens: dict | None) -> dict[str, int]:
-    kind = "vla" if isinstance(cfg, VLAConfig) else "llm"
-    out = {"vision": cfg.num_patches} if kind == "vla" else {}
-    out["prompt"] = DEFAULT_PROMPT[kind]
-    for name, n in (tokens or {}).items():
-        if not isinstance(n, int) or isinstance(n, bool) or not 1 <= n <= 1_000_000:
-            raise EdgeNavError(f"tokens[{name!r}]={n!r} must be an integer in 1..1000000")
-        if name == "vision" and n != out.get("vision"):
-            raise EdgeNavError(f"tokens['vision']={n}: this arch makes {out.get('vision', 0)}")
-        out[name] = n
-    return out
-
-
 def export_segments(
     arch: str | Path | ArchConfig,
     out_dir: str | Path,
-    *,
-    precision: str = "fp16",
-    weightless: bool = True,
-    tokens: dict[str, int] | None = None,
-    model: nn.Module | None = None,
-    dtype: torch.dtype | None = None,
-    variant: str = "base",
-    exit_layers: tuple[int, ...] = (),
-    lm_head: bool = True,
-    extra_segments: SegmentFn | None = None,
-    post_process: PostProcess | None = None,
-    cache_key: str | None = None,
-    seed: int = 0,
+    options: ExportOptions | None = None,
+    **kwargs,
 ) -> Path:
     """Write ``out_dir/<segment>.onnx`` + ``manifest.json``; returns the manifest path.
 
-    ``dtype`` defaults to float16 when weightless (what a Jetson runs) and float32 otherwise
-    (what onnxruntime's CPU kernels run). ``precision`` is the stored weight format the manifest
-    declares (orin_emu re-prices plain MatMul weights in it). ``lm_head=False`` exports no
-    vocabulary head (``model`` then needs no ``lm_head``); see the module docstring for hooks.
+    ``options`` (or the same fields as keywords) say what to export; see ``ExportOptions`` and
+    the module docstring for the hooks. An up-to-date export already in ``out_dir`` is kept.
     """
+    if options is not None and kwargs:
+        raise EdgeNavError("export_segments: pass ExportOptions or keywords, not both")
+    opts = options or ExportOptions(**kwargs)
     cfg = arch if isinstance(arch, LlamaConfig | VLAConfig) else load_arch(arch)
-    if precision not in FORMATS:
-        raise EdgeNavError(f"precision {precision!r} is not one of {', '.join(FORMATS.names())}")
-    n_layers = (cfg if isinstance(cfg, LlamaConfig) else cfg.text).num_hidden_layers
-    bad = [e for e in exit_layers if not 1 <= e < n_layers]
-    if bad:
-        raise EdgeNavError(f"exit layer {bad[0]} outside 1..{n_layers - 1}")
-    dtype = dtype or (torch.float16 if weightless else torch.float32)
-    tok = _tokens(cfg, tokens)
+    opts.check(cfg)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    hooked = model is not None or extra_segments is not None or post_process is not None
-    key = None
-    if cache_key is not None or not hooked:
-        options = {"precision": precision, "weightless": weightless, "tokens": tok, "seed": seed,
-                   "dtype": str(dtype), "variant": variant, "exit_layers": list(exit_layers),
-                   "lm_head": lm_head, "cache_key": cache_key}  # fmt: skip
-        key = _export_key(cfg, options)
-        if _is_cached(out, key):
-            return out / "manifest.json"
+    key = export_key(cfg, opts)
+    if is_cached(out, key):
+        return out / "manifest.json"
+    dtype = opts.dtype or (torch.float16 if opts.weightless else torch.float32)
+    model = opts.model
     if model is None:
-        model = _build_model(cfg, weightless, dtype, seed)
-    device = torch.device("meta") if weightless else torch.device("cpu")
-    ctx = ExportContext(cfg, model, device, dtype, tok, weightless)
-    segments = vision_segments(ctx) + backbone_segments(ctx, lm_head)
-    segments += extra_segments(ctx) if extra_segments else []
-    entries = _entries(segments)
+        model = _build_model(cfg, opts.weightless, dtype, opts.seed)
+    device = torch.device("meta") if opts.weightless else torch.device("cpu")
+    tokens = export_tokens(cfg, opts.tokens)
+    ctx = ExportContext(cfg, model, device, dtype, tokens, opts.weightless)
+    segments = vision_segments(ctx) + backbone_segments(ctx, opts.lm_head)
+    segments += opts.extra_segments(ctx) if opts.extra_segments else []
+    specs = _specs(segments)
 
     # From here the folder is being rewritten: without key and manifest it never looks complete.
     (out / KEY_FILE).unlink(missing_ok=True)
     (out / "manifest.json").unlink(missing_ok=True)
-    _export_all(segments, out, weightless, post_process)
-    manifest = {
-        "format": FORMAT,
-        "model": cfg.name,
-        "variant": variant,
-        "precision": precision,
-        "num_layers": n_layers,
-        "exit_layers": sorted(exit_layers),
-        "tokens": tok,
-        "segments": entries,
-    }
-    atomic_write(out / "manifest.json", (json.dumps(manifest, indent=2) + "\n").encode())
+    _export_all(segments, out, opts.weightless, opts.post_process)
+    manifest = Manifest(
+        model=cfg.name,
+        num_layers=text_config(cfg).num_hidden_layers,
+        segments=specs,
+        variant=opts.variant,
+        precision=opts.precision,
+        exit_layers=tuple(sorted(opts.exit_layers)),
+        tokens=tokens,
+    )
+    atomic_write(out / "manifest.json", (json.dumps(manifest.to_json(), indent=2) + "\n").encode())
     if key is not None:
         atomic_write(out / KEY_FILE, key.encode())
     return out / "manifest.json"
 
 
-def _entries(segments: list[Segment]) -> list[dict]:
+def _specs(segments: list[Segment]) -> tuple[SegmentSpec, ...]:
     """Manifest entries; checks names are unique and shared files have an exporting segment."""
     owners = {}
     for seg in segments:
@@ -458,11 +410,15 @@ def _entries(segments: list[Segment]) -> list[dict]:
     dup = next((n for n in names if names.count(n) > 1), None)
     if dup is not None:
         raise EdgeNavError(f"segment name {dup!r} appears twice")
-    entries = []
+    specs = []
     for seg in segments:
         if seg.file not in owners:
             raise EdgeNavError(f"segment {seg.name!r}: no segment with a module exports {seg.file}")
         params = seg.params if seg.params is not None else _param_count(owners[seg.file].module)
-        entries.append({"name": seg.name, "role": seg.role, "onnx": seg.file, **seg.fields,
-                        "params": params})  # fmt: skip
-    return entries
+        fields = dict(seg.fields)
+        known = {k: fields.pop(k) for k in ("after_layer", "precision", "shares_weights_with")
+                 if k in fields}  # fmt: skip
+        layers = tuple(fields.pop("layers", ()))
+        specs.append(SegmentSpec(seg.name, seg.role, seg.file, params, layers, **known,
+                                 extra=fields))  # fmt: skip
+    return tuple(specs)
