@@ -19,7 +19,10 @@ from typing import Any
 
 from orin_emu.errors import EmuError
 
-PROFILES_DIR = Path(__file__).resolve().parents[1] / "profiles"
+# Built-in profiles: the repo's top-level profiles/ folder, reached as package data through the
+# orin_emu/profiles link (a wheel holds the files themselves), so installs without the source
+# tree have them too.
+PROFILES_DIR = Path(__file__).resolve().parent / "profiles"
 FITTED_PATH = Path(__file__).resolve().parent / "data" / "gpu_efficiency.json"
 SM_PER_TPC = 2  # orin.md: 16 SM = 8 TPC
 COMPUTE_DTYPES = ("fp16", "int8", "fp32")
@@ -302,7 +305,7 @@ def _resolve(name_or_path: str | Path) -> Path:
 
 
 def list_profiles() -> list[str]:
-    """Built-in profile names (file stems in the repo's profiles/ folder)."""
+    """Built-in profile names (file stems in the package's profiles folder)."""
     return sorted(p.stem for p in PROFILES_DIR.glob("*.toml"))
 
 
