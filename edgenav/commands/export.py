@@ -5,13 +5,14 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from edgenav.model.variant_table import VARIANTS  # torch-free, so --help stays light
+
 SCALES = ("nano", "openvla-7b")  # edgenav.model.export.SCALES, kept here so --help stays light
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("export", help="export a variant as segment graphs for the emulator")
-    p.add_argument("--variant", required=True, help="fp16, deer-vla, int8-ptq, gptq-4bit, "
-                   "static-qlora, edgenav-qe or only-dee")  # fmt: skip
+    p.add_argument("--variant", required=True, help=", ".join(VARIANTS))
     p.add_argument(
         "--scale",
         choices=SCALES,
@@ -34,7 +35,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from edgenav.errors import EdgeNavError
     from edgenav.model.export import export_variant
-    from edgenav.model.variants import get_variant
+    from edgenav.model.variant_table import get_variant
 
     variant = get_variant(args.variant)
     if args.merge_lora and variant.adapters != "lora":

@@ -19,7 +19,6 @@ values held in float32 (CPU kernels are float32), so torch and onnxruntime agree
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass
 
 import torch
 from torch import Tensor
@@ -29,43 +28,31 @@ from edgenav.errors import EdgeNavError
 from edgenav.model.checkpoint import load_state, read_state
 from edgenav.model.lam import NavLAM, build_lam, random_observations
 from edgenav.model.policies import ExitPolicy, calibrate_static, make_policy
+from edgenav.model.variant_table import (  # the torch-free table, re-exported here
+    DECODER_LINEARS,
+    DEE_TAU,
+    LORA,
+    STATIC_BUDGET,
+    VARIANTS,
+    Variant,
+    get_variant,
+)
 from edgenav.quant import add_lora, gptq_quantize_model, quantize_model_nf4
 from edgenav.quant.int8 import calibrate, quantize_model_int8
 
-DECODER_LINEARS = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
-LORA = {"r": 64, "alpha": 16, "targets": ("q_proj", "v_proj")}  # the paper's adapters
-DEE_TAU = 0.75  # nats: the paper's calibrated threshold (recalibrate per trained model)
-STATIC_BUDGET = 0.6  # DeeR-VLA compute budget: mean decoder layers per step / depth
-
-
-@dataclass(frozen=True)
-class Variant:
-    name: str
-    weights: str  # key of WEIGHTS: how decoder linears are stored
-    adapters: str  # "full" (every weight trained), "lora" (frozen base + LoRA), "none"
-    exits: str  # exit policy name
-    precision: str  # the stored format orin_emu prices (its PRECISIONS)
-
-
-VARIANTS: dict[str, Variant] = {
-    v.name: v
-    for v in (
-        Variant("fp16", "fp16", "full", "none", "fp16"),
-        Variant("deer-vla", "w8a8", "full", "static", "w8a8"),
-        Variant("int8-ptq", "w8a8", "full", "none", "w8a8"),
-        Variant("gptq-4bit", "gptq4", "none", "none", "w4a16"),
-        Variant("static-qlora", "nf4", "lora", "none", "nf4"),
-        Variant("edgenav-qe", "nf4", "lora", "dee", "nf4"),
-        Variant("only-dee", "fp16", "full", "dee", "fp16"),
-    )
-}
-
-
-def get_variant(name: str) -> Variant:
-    if name not in VARIANTS:
-        raise EdgeNavError(f"unknown variant {name!r}; valid: {', '.join(VARIANTS)}")
-    return VARIANTS[name]
-
+__all__ = [
+    "DECODER_LINEARS",
+    "DEE_TAU",
+    "LORA",
+    "STATIC_BUDGET",
+    "VARIANTS",
+    "Variant",
+    "WEIGHTS",
+    "build_variant",
+    "calibration_batches",
+    "get_variant",
+    "variant_policy",
+]
 
 Batches = list[tuple[Tensor, Tensor]]
 

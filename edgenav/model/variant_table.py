@@ -1,0 +1,51 @@
+"""The seven variants as data (see ``edgenav.model.variants`` for building them): no torch,
+so the CLI and the emulator path can list and validate variants cheaply.
+
+``Variant.weights`` names the stored weight format of the decoder linears in orin_emu's format
+registry (``gptq4`` is the alias of ``w4a16``); ``Variant.precision`` is that format's name.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from edgenav.errors import EdgeNavError
+from orin_emu.formats import get_format
+
+DECODER_LINEARS = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
+LORA = {"r": 64, "alpha": 16, "targets": ("q_proj", "v_proj")}  # the paper's adapters
+DEE_TAU = 0.75  # nats: the paper's calibrated threshold (recalibrate per trained model)
+STATIC_BUDGET = 0.6  # DeeR-VLA compute budget: mean decoder layers per step / depth
+
+
+@dataclass(frozen=True)
+class Variant:
+    name: str
+    weights: str  # key of variants.WEIGHTS: how decoder linears are stored (a format name)
+    adapters: str  # "full" (every weight trained), "lora" (frozen base + LoRA), "none"
+    exits: str  # exit policy name
+
+    @property
+    def precision(self) -> str:
+        """The stored format orin_emu prices (``weights`` resolved in its format registry)."""
+        return get_format(self.weights).name
+
+
+VARIANTS: dict[str, Variant] = {
+    v.name: v
+    for v in (
+        Variant("fp16", "fp16", "full", "none"),
+        Variant("deer-vla", "w8a8", "full", "static"),
+        Variant("int8-ptq", "w8a8", "full", "none"),
+        Variant("gptq-4bit", "gptq4", "none", "none"),
+        Variant("static-qlora", "nf4", "lora", "none"),
+        Variant("edgenav-qe", "nf4", "lora", "dee"),
+        Variant("only-dee", "fp16", "full", "dee"),
+    )
+}
+
+
+def get_variant(name: str) -> Variant:
+    if name not in VARIANTS:
+        raise EdgeNavError(f"unknown variant {name!r}; valid: {', '.join(VARIANTS)}")
+    return VARIANTS[name]
