@@ -27,7 +27,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 from orin_emu.errors import EmuError
-from orin_emu.profile import PowerMode, Profile
+from orin_emu.profile import AMBIENT_C, PowerMode, Profile
 
 
 def _voltage_frac(f: float, f_lo: float, f_hi: float, v_min: float) -> float:
@@ -137,7 +137,6 @@ class TwoNodeRC:
         )
 
 
-AMBIENT_C = (-40.0, 85.0)  # the Orin modules' operating range (industrial grade: -40..85 C)
 CLOCK_CAP = (0.05, 1.0)  # a fixed cap below 5% of the top clock is no sensible experiment
 
 

@@ -26,6 +26,7 @@ PROFILES_DIR = Path(__file__).resolve().parent / "profiles"
 FITTED_PATH = Path(__file__).resolve().parent / "data" / "gpu_efficiency.json"
 SM_PER_TPC = 2  # orin.md: 16 SM = 8 TPC
 COMPUTE_DTYPES = ("fp16", "int8", "fp32")
+AMBIENT_C = (-40.0, 85.0)  # the Orin modules' operating range (industrial grade: -40..85 C)
 
 
 @dataclass(frozen=True)
@@ -155,7 +156,7 @@ SCHEMA: dict[str, dict[str, Spec]] = {
     "cpu": {"cores": ("int", 1, 512)},
     "thermal": {
         "default_cooling": ("str", None, None),
-        "ambient_c": ("float", -40, 85),
+        "ambient_c": ("float", *AMBIENT_C),
         "c_j_per_c": ("float", 0.1, 1e6),
         "trip_c": ("float", 20, 150),
         "release_c": ("float", 0, 150),

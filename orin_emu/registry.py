@@ -48,6 +48,10 @@ class Registry(Generic[T]):
             raise EmuError(f"unknown {self.what} {name!r}; allowed: {', '.join(self._entries)}")
         return self._entries[key]
 
+    def aliases(self, name: str) -> tuple[str, ...]:
+        """The old names kept for the entry ``name``."""
+        return tuple(a for a, n in self._aliases.items() if n == name)
+
     def names(self) -> tuple[str, ...]:
         """Canonical names, in registration order (aliases are not listed)."""
         return tuple(self._entries)
