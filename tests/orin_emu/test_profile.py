@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 from orin_emu.errors import EmuError
 from orin_emu.profile import PROFILES_DIR, list_profiles, load_profile
 
-AGX64 = PROFILES_DIR / "jetson-agx-orin-64gb.toml"
+AGX64 = (PROFILES_DIR / "jetson-agx-orin-64gb.toml").resolve()  # messages name the source file
 BUILTIN = [
     "jetson-agx-orin-32gb",
     "jetson-agx-orin-64gb",
@@ -20,8 +20,12 @@ BUILTIN = [
 ]
 
 
-def test_list_profiles_has_the_four_modules():
-    assert list_profiles() == BUILTIN
+def test_list_profiles_is_the_profiles_folder():
+    """Every TOML in the repo's profiles/ folder is a built-in (the package reaches it by a link),
+    so a new module is one file there."""
+    top = Path(__file__).resolve().parents[2] / "profiles"
+    assert list_profiles() == sorted(p.stem for p in top.glob("*.toml"))
+    assert set(BUILTIN) <= set(list_profiles())
 
 
 @pytest.mark.parametrize("name", BUILTIN)
