@@ -31,10 +31,10 @@ def build_from_scratch(tmp: Path):
     os.environ["EDGENAV_CACHE"] = str(tmp / "edgenav")
     os.environ["ORIN_EMU_CACHE"] = str(tmp / "orin_emu")
     from edgenav.model.arch_export import export_arch
-    from orin_emu.profile import load_profile
+    from orin_emu.formats import get_format
+    from orin_emu.pricing import PassKernels
     from orin_emu.runtime import get_runtime
     from orin_emu.segments import SegmentedModel
-    from orin_emu.sim import ChunkPricer
     from orin_emu.workload import WorkloadOptions, build_plan
 
     t0 = time.perf_counter()
@@ -43,13 +43,12 @@ def build_from_scratch(tmp: Path):
     model = SegmentedModel.load(manifest)
     plan = build_plan("nav-step", model, WorkloadOptions(steps=1, exit_layers=EXITS,
                                                          exit_probs=PROBS))  # fmt: skip
-    profile = load_profile("jetson-agx-orin-64gb")
-    pricer = ChunkPricer(model, plan, profile, profile.mode(), get_runtime("tensorrt"), "nf4",
-                         "bnb")  # fmt: skip
+    nf4 = get_format("nf4")
+    kernels = PassKernels(model, plan, get_runtime("tensorrt"), nf4, "bnb")
     for chunk in plan.chunks:
         for p in chunk.passes:
-            pricer.kernels(p)
-    model.weight_bytes("nf4")
+            kernels(p)
+    model.weight_bytes(nf4)
     t2 = time.perf_counter()
     return manifest, t1 - t0, t2 - t1
 

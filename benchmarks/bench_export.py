@@ -20,20 +20,23 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         os.environ["ORIN_EMU_CACHE"] = str(Path(tmp) / "cache")  # from scratch: no cached traces
         from edgenav.export import export_segments
+        from orin_emu.formats import get_format
+        from orin_emu.runtime import get_runtime
         from orin_emu.segments import SegmentedModel
 
         t0 = time.perf_counter()
         manifest = export_segments(ARCH, Path(tmp) / "graphs")
         t1 = time.perf_counter()
         model = SegmentedModel.load(manifest)
-        firsts = {s["onnx"]: s["name"] for s in reversed(model.segments)}
+        firsts = {s.onnx: s.name for s in reversed(model.manifest.segments)}
+        trt, nf4 = get_runtime("tensorrt"), get_format("nf4")
         for name in firsts.values():
-            model.kernels(name, seq=280, past=0, runtime="tensorrt", precision="nf4")
+            model.kernels(name, seq=280, past=0, runtime=trt, precision=nf4)
         t2 = time.perf_counter()
         export_segments(ARCH, Path(tmp) / "graphs")
         t3 = time.perf_counter()
         sizes = {f: (manifest.parent / f).stat().st_size // 1024 for f in firsts}
-        fp16 = sum(model.weight_bytes("fp16").values())
+        fp16 = sum(model.weight_bytes(get_format("fp16")).values())
     print(
         f"{ARCH}: export {t1 - t0:.1f} s, trace+lower {t2 - t1:.1f} s, total {t2 - t0:.1f} s "
         f"(target < 60 s, 1 thread); cached re-export {1e3 * (t3 - t2):.1f} ms"
