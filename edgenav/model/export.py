@@ -24,6 +24,7 @@ Nano graphs compute in float32 (onnxruntime's CPU kernels) on FP16-rounded float
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import onnx
@@ -45,6 +46,7 @@ from edgenav.model.variants import (
 from edgenav.quant import add_lora, dequantized_copy, merge_lora, quantized_weights
 from edgenav.quant.onnx_ops import quantize_onnx_linears
 from orin_emu.atomic import atomic_write
+from orin_emu.manifest import Manifest, SegmentSpec
 
 SCALES = ("nano", "openvla-7b")
 WEIGHTED_SCALES = ("nano",)  # small enough to hold real weights; the rest are weightless
@@ -181,14 +183,15 @@ def export_variant(
 
 
 def _finish_manifest(path: Path, lam: NavLAM, spec, merge: bool) -> None:
-    """Add per-segment precision, run order and variant details."""
-    manifest = json.loads(path.read_text())
-    segments = manifest["segments"]
-    for seg in segments:
-        seg.setdefault("precision", spec.precision if seg["role"] == "decoder" else "fp16")
-    manifest["order"] = _run_order(segments)
+    """Add per-segment precision, run order and variant details (through orin_emu's Manifest)."""
+    manifest, _ = Manifest.read(path)
+    default = {"decoder": spec.precision}
+    segments = tuple(
+        s if s.precision else replace(s, precision=default.get(s.role, "fp16"))
+        for s in manifest.segments
+    )
     lora = spec.adapters == "lora"
-    manifest["lam"] = {
+    lam_info = {
         "weights": spec.weights,
         "adapters": spec.adapters,
         "exit_policy": spec.exits,
@@ -198,24 +201,26 @@ def _finish_manifest(path: Path, lam: NavLAM, spec, merge: bool) -> None:
             "prompt": f"BOS, goal, {HISTORY} previous actions",
         },  # fmt: skip
         "actions": ["STOP", "FORWARD", "LEFT", "RIGHT"],
-        "total_params": sum(s["params"] * max(1, len(s.get("layers", []))) for s in segments),
+        "total_params": sum(s.params * s.copies for s in segments),
     }
-    atomic_write(path, (json.dumps(manifest, indent=2) + "\n").encode())
+    extra = {**manifest.extra, "order": _run_order(segments), "lam": lam_info}
+    manifest = replace(manifest, segments=segments, extra=extra)
+    atomic_write(path, (json.dumps(manifest.to_json(), indent=2) + "\n").encode())
 
 
-def _run_order(segments: list[dict]) -> list[str]:
+def _run_order(segments: tuple[SegmentSpec, ...]) -> list[str]:
     """Segment names in execution order for one full-depth step (exits where they sit)."""
     by_role = {}
     for s in segments:
-        by_role.setdefault(s["role"], []).append(s)
-    order = [s["name"] for s in by_role.get("vision", []) + by_role.get("embed", [])]
-    exits = {s["after_layer"]: s["name"] for s in by_role.get("exit_head", [])}
-    layer_seg = {i: s["name"] for s in by_role.get("decoder", []) for i in s["layers"]}
+        by_role.setdefault(s.role, []).append(s)
+    order = [s.name for s in by_role.get("vision", []) + by_role.get("embed", [])]
+    exits = {s.after_layer: s.name for s in by_role.get("exit_head", [])}
+    layer_seg = {i: s.name for s in by_role.get("decoder", []) for i in s.layers}
     for i in sorted(layer_seg):
         order.append(layer_seg[i])
         if i in exits:
             order.append(exits[i])
-    return order + [s["name"] for s in by_role.get("final_head", [])]
+    return order + [s.name for s in by_role.get("final_head", [])]
 
 
 __all__ = ["SCALES", "WEIGHTS", "export_variant", "build_export_model", "FinalHead"]
