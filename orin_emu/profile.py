@@ -19,10 +19,14 @@ from typing import Any
 
 from orin_emu.errors import EmuError
 
-PROFILES_DIR = Path(__file__).resolve().parents[1] / "profiles"
+# Built-in profiles: the repo's top-level profiles/ folder, reached as package data through the
+# orin_emu/profiles link (a wheel holds the files themselves), so installs without the source
+# tree have them too.
+PROFILES_DIR = Path(__file__).resolve().parent / "profiles"
 FITTED_PATH = Path(__file__).resolve().parent / "data" / "gpu_efficiency.json"
 SM_PER_TPC = 2  # orin.md: 16 SM = 8 TPC
 COMPUTE_DTYPES = ("fp16", "int8", "fp32")
+AMBIENT_C = (-40.0, 85.0)  # the Orin modules' operating range (industrial grade: -40..85 C)
 
 
 @dataclass(frozen=True)
@@ -39,6 +43,12 @@ class PowerMode:
     cpu_cores_online: int
     cpu_max_mhz: float
     power_budget_w: float  # the mode's module power budget
+
+    def cap_level(self, clock_cap: float) -> int:
+        """Ladder index of the highest step at or below clock_cap x gpu_max_mhz (a fixed
+        throttle snaps down to the ladder; the lowest step when none is that low)."""
+        limit = clock_cap * self.gpu_max_mhz * (1 + 1e-9)
+        return max((i for i, f in enumerate(self.gpu_clock_steps_mhz) if f <= limit), default=0)
 
 
 @dataclass(frozen=True)
@@ -127,7 +137,6 @@ class PowerParams:
 # ---------------------------------------------------------------------------------------------
 # Schema: key -> (type, low, high). Types: "int", "float", "ladder", "str". Bounds inclusive.
 Spec = tuple[str, float | None, float | None]
-INF = float("inf")
 SCHEMA: dict[str, dict[str, Spec]] = {
     "": {"name": ("str", None, None), "default_power_mode": ("str", None, None)},
     "gpu": {
@@ -147,7 +156,7 @@ SCHEMA: dict[str, dict[str, Spec]] = {
     "cpu": {"cores": ("int", 1, 512)},
     "thermal": {
         "default_cooling": ("str", None, None),
-        "ambient_c": ("float", -40, 85),
+        "ambient_c": ("float", *AMBIENT_C),
         "c_j_per_c": ("float", 0.1, 1e6),
         "trip_c": ("float", 20, 150),
         "release_c": ("float", 0, 150),
@@ -297,7 +306,7 @@ def _resolve(name_or_path: str | Path) -> Path:
 
 
 def list_profiles() -> list[str]:
-    """Built-in profile names (file stems in the repo's profiles/ folder)."""
+    """Built-in profile names (file stems in the package's profiles folder)."""
     return sorted(p.stem for p in PROFILES_DIR.glob("*.toml"))
 
 

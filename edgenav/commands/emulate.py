@@ -1,27 +1,25 @@
 """``edgenav emulate``: run a model on an emulated Jetson and report latency, memory and energy.
 
-``--arch`` exports the architecture's segment graphs without weights (meta device) into a cache
-folder keyed by the export's content hash ($EDGENAV_CACHE or ~/.cache/edgenav), adding the
-EdgeNav-QE action heads (exit heads after ``--exit-layers`` and the final head) that nav-step
-needs; ``--onnx`` emulates any single graph. orin_emu does the rest from the ONNX files alone.
+``--arch`` exports the architecture's segment graphs without weights with the action heads
+nav-step needs (``edgenav.export.arch.export_arch``, cached by content; a warm cache imports no
+torch); ``--onnx`` emulates any single graph or an export's folder. orin_emu does the rest from
+the ONNX files alone.
 """
 
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
-from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from edgenav.errors import EdgeNavError
-from edgenav.paths import cache_root
-from orin_emu.report import RunResult
+from orin_emu.formats import FORMATS
+from orin_emu.runtime import NF4_KERNELS, RUNTIMES
+from orin_emu.workload import WORKLOADS
 
-PRECISIONS = ("fp16", "w8a8", "w8a16", "w4a16", "nf4")
-WORKLOADS = ("nav-step", "vla-actions", "llm-decode", "single-pass")
-RUNTIMES = ("tensorrt", "torch-eager", "mlc")
-NF4_KERNELS = ("bnb", "fused")
+if TYPE_CHECKING:
+    from orin_emu.report import RunResult
 
 
 def _list_of(cast: type, what: str):
@@ -42,46 +40,6 @@ _int_list = _list_of(int, "integers")
 _float_list = _list_of(float, "numbers")
 
 
-def _action_heads(exit_layers: tuple[int, ...]):
-    """Export hook: one exit head per exit layer (one shared graph) and the final head."""
-    from edgenav.arch.llama import RMSNorm
-    from edgenav.export import Segment
-    from edgenav.model.exits import ActionHead
-
-    def segments(ctx) -> list[Segment]:
-        d = ctx.text.hidden_size
-        with ctx.device:
-            head = ActionHead(d, RMSNorm(d, ctx.text.rms_norm_eps)).to(ctx.dtype)
-            final = ActionHead(d, ctx.backbone.norm).to(ctx.dtype)
-        example = {"last_hidden": ctx.tensor(1, d)}
-        out = [
-            Segment(
-                f"exit_{layer}",
-                "exit_head",
-                head if i == 0 else None,
-                dict(example),
-                ("logits",),
-                fields={"after_layer": layer},
-                onnx="exit_head.onnx",
-            )
-            for i, layer in enumerate(exit_layers)
-        ]
-        return [*out, Segment("final", "final_head", final, dict(example), ("logits",))]
-
-    return segments
-
-
-def _check_exits(exit_layers: Sequence[int], cfg) -> tuple[int, ...]:
-    depth = (getattr(cfg, "text", None) or cfg).num_hidden_layers
-    exits = tuple(sorted({int(v) for v in exit_layers}))
-    if exits and not (1 <= exits[0] and exits[-1] < depth):
-        raise EdgeNavError(
-            f"--exit-layers {list(exits)}: exit layers must be inside {cfg.name}'s depth "
-            f"(1..{depth - 1})"
-        )
-    return exits
-
-
 def _exit_layers(args: argparse.Namespace) -> tuple[int, ...]:
     """Exit heads to export: --exit-layers, else the exits a --depth-trace visits."""
     from edgenav.arch.config import load_arch
@@ -94,31 +52,6 @@ def _exit_layers(args: argparse.Namespace) -> tuple[int, ...]:
     return tuple(sorted({int(v) for v in read_depth_trace(args.depth_trace, depth)} - {depth}))
 
 
-def export_arch(arch: str, exit_layers: Sequence[int] = ()) -> Path:
-    """Weightless segment export of ``arch`` with action heads after ``exit_layers``, cached
-    by content (the CLI's ``--arch`` path; also the way in from notebooks and benchmarks)."""
-    from edgenav.arch.config import load_arch, to_dict
-    from edgenav.export import export_segments
-
-    cfg = load_arch(arch)
-    exits = _check_exits(exit_layers, cfg)
-    key = json.dumps(
-        {"arch": to_dict(cfg), "exits": list(exits), "heads": "action/1"},
-        sort_keys=True,
-        default=str,
-    )
-    digest = hashlib.sha256(key.encode()).hexdigest()[:16]
-    out = cache_root() / "segments" / f"{cfg.name}-{digest}"
-    return export_segments(
-        cfg,
-        out,
-        weightless=True,
-        exit_layers=exits,
-        extra_segments=_action_heads(exits),
-        cache_key=digest,
-    )
-
-
 def load_model(args: argparse.Namespace):
     from orin_emu.segments import SegmentedModel
 
@@ -127,6 +60,8 @@ def load_model(args: argparse.Namespace):
         if path.is_dir() or path.name == "manifest.json":
             return SegmentedModel.load(path)
         return SegmentedModel.from_onnx(path)
+    from edgenav.model.arch_export import export_arch
+
     return SegmentedModel.load(export_arch(args.arch, _exit_layers(args)))
 
 
@@ -156,14 +91,15 @@ def inputs_echo(args: argparse.Namespace, model, mode: str) -> dict:
     echo |= {
         "power_mode": mode,
         "thermal": not args.no_thermal,
-        "model": model.manifest.get("model", "?"),
-        "precision": args.precision or model.manifest.get("precision"),  # what was priced
+        "model": model.manifest.model,
+        "precision": args.precision or model.manifest.precision,  # what was priced
     }
     return {k: list(v) if isinstance(v, tuple) else v for k, v in echo.items()}
 
 
 def run(args: argparse.Namespace) -> RunResult:
     """Build the plan and the config from parsed arguments and emulate (shared with tests)."""
+    from orin_emu.formats import get_format
     from orin_emu.profile import load_profile
     from orin_emu.runtime import get_runtime
     from orin_emu.sim import SimConfig, run_workload
@@ -175,12 +111,11 @@ def run(args: argparse.Namespace) -> RunResult:
         raise EdgeNavError("--exit-probs needs --exit-layers")
     profile = load_profile(args.profile)
     mode = profile.mode(args.power_mode)
-    runtime = get_runtime(args.runtime)
     cfg = SimConfig(
         profile=profile,
         power_mode=mode.name,
-        runtime=runtime.name,
-        precision=args.precision,
+        runtime=get_runtime(args.runtime),
+        precision=get_format(args.precision) if args.precision else None,
         nf4_kernel=args.nf4_kernel,
         cpu_load=args.cpu_load,
         ambient_c=args.ambient_c,
@@ -224,14 +159,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--precision",
-        choices=PRECISIONS,
+        choices=FORMATS.names(),
         default=None,
         help="stored weight format (default: as the graph stores it)",
     )
     p.add_argument("--profile", required=True, help="profile name (profiles/) or a .toml path")
     p.add_argument("--power-mode", default=None, help="nvpmodel mode name (default: profile's)")
-    p.add_argument("--runtime", choices=RUNTIMES, default="tensorrt")
-    p.add_argument("--workload", choices=WORKLOADS, required=True)
+    p.add_argument("--runtime", choices=RUNTIMES.names(), default="tensorrt")
+    p.add_argument("--workload", choices=WORKLOADS.names(), required=True)
     p.add_argument("--prompt-tokens", type=int, default=None)
     p.add_argument("--new-tokens", type=int, default=None)
     p.add_argument("--steps", type=int, default=100)
