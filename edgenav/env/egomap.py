@@ -162,6 +162,10 @@ class _Layer:
     def obstacle(self) -> np.ndarray:
         return self.planes[: self.n, : self.n, 1] > 0
 
+    @property
+    def visited(self) -> np.ndarray:
+        return self.planes[: self.n, : self.n, 2] > 0
+
 
 class EgoMap:
     """The map of one episode: ``reset()``, then ``update(obs)`` after every observation."""

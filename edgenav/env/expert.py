@@ -18,6 +18,7 @@ alternating LEFT/RIGHT actions the whole chosen primitive is replayed. If no pri
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 
@@ -52,8 +53,8 @@ def primitives(turn_rad: float = TURN_RAD) -> list[tuple[int, ...]]:
 class GreedyGeodesicFollower:
     """Oracle policy on one goal field: ``next_action(x, z, yaw) -> action``.
 
-    ``lattice`` (anything with ``origin_xz`` and ``cell_m``; default the scene) is the grid the
-    field lives on, so a field on a coarser lattice (the frontier expert's) works the same way.
+    ``lookup`` (world x, z -> metres; default: ``distance`` on the scene's grid) lets the same
+    scoring follow a field kept elsewhere, e.g. the frontier expert's on the agent's own map.
     """
 
     def __init__(
@@ -61,10 +62,12 @@ class GreedyGeodesicFollower:
         scene: Scene,
         distance: np.ndarray,
         goal_radius: float = GOAL_RADIUS_M,
-        lattice=None,
+        lookup: Callable[[float, float], float] | None = None,
+        collision_penalty: float = 0.25,
     ):
         self.scene, self.distance, self.goal_radius = scene, distance, goal_radius
-        self.lattice = scene if lattice is None else lattice
+        self.lookup = lookup
+        self.collision_penalty = collision_penalty  # habitat-sim's 0.25
         self.primitives = primitives()
         self.reset()
 
@@ -73,7 +76,9 @@ class GreedyGeodesicFollower:
         self._queue: list[int] = []
 
     def _geo(self, x: float, z: float) -> float:
-        return distance_at(self.distance, self.lattice, x, z)
+        if self.lookup is not None:
+            return self.lookup(x, z)
+        return distance_at(self.distance, self.scene, x, z)
 
     def _score(self, prim: tuple[int, ...], x: float, z: float, yaw: float, before: float):
         for a in prim[:-1]:
@@ -85,7 +90,7 @@ class GreedyGeodesicFollower:
         return (
             (before - after) / FORWARD_STEP_M
             - 0.0125 * n
-            - 0.25 * collided
+            - self.collision_penalty * collided
             - 0.05 * (edge < CLEARANCE_M)
         )
 
@@ -102,7 +107,10 @@ class GreedyGeodesicFollower:
         if self._queue:
             return self._record(self._queue.pop(0))
         before = self._geo(x, z) if before is None else before
-        scores = [self._score(p, x, z, yaw, before) for p in self.primitives]
+        scores = np.nan_to_num([self._score(p, x, z, yaw, before) for p in self.primitives],
+                               nan=-np.inf)  # fmt: skip
+        if not np.isfinite(scores).any():  # off every field (a learner drove here): look
+            return self._record(TURN_LEFT)
         best = self.primitives[int(np.argmax(scores))]  # first maximum, as a strict ">" scan
         if self._thrashing():
             self._queue = list(best[1:])

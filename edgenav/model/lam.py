@@ -84,6 +84,17 @@ def prompt_ids(objectgoal: Tensor, prev_actions: Tensor, vocab_size: int) -> Ten
     return torch.stack([bos, base + goal, base + NUM_CATEGORIES + history], 1)
 
 
+def mirror_history_ids(ids: Tensor, vocab_size: int) -> Tensor:
+    """Prompt ids of the left-right mirrored episode: LEFT and RIGHT swap in the history."""
+    base = vocab_size - NAV_TOKENS + NUM_CATEGORIES
+    code = ids[:, 2] - base
+    digits = torch.stack([(code // 5**p) % 5 for p in range(HISTORY - 1, -1, -1)], 1)
+    swapped = torch.where(digits == 3, 4, torch.where(digits == 4, 3, digits))  # LEFT <-> RIGHT
+    out = ids.clone()
+    out[:, 2] = base + (swapped * 5 ** torch.arange(HISTORY - 1, -1, -1)).sum(1)
+    return out
+
+
 def frame_uint8(rgb: Tensor, depth: Tensor, image_size: int, channels: int) -> Tensor:
     """[B, H, W, 3] uint8 + [B, H, W, 1] float -> [B, S, S, channels] uint8: the resized frame
     a host sends the accelerator (depth in 1/255 steps of the 4.5 m range, ~1.8 cm). Storing

@@ -23,7 +23,7 @@ from edgenav.env.gym_env import EnvConfig
 from edgenav.env.runner import run_episodes
 from edgenav.errors import EdgeNavError
 from edgenav.model.agent import LAMAgent
-from edgenav.model.lam import NavInput, NavLAM
+from edgenav.model.lam import NavInput, NavLAM, mirror_history_ids
 from edgenav.model.policies import make_policy
 from orin_emu.atomic import atomic_path
 
@@ -55,11 +55,19 @@ class ImitationBuffer:
             return self
         return ImitationBuffer(*(np.concatenate([getattr(p, f) for p in parts]) for f in FIELDS))
 
-    def batch(self, rows: np.ndarray) -> tuple[NavInput, torch.Tensor]:
-        inp = NavInput(
-            *(torch.from_numpy(getattr(self, f)[rows]) for f in ("frame", "egomap", "ids"))
-        )
-        return inp, torch.from_numpy(self.label[rows])
+    def batch(self, rows: np.ndarray, flip: np.ndarray | None = None, vocab: int = 0):
+        """(inputs, labels) of ``rows``; rows where ``flip`` is True are mirrored left-right
+        (frame and map columns reversed, LEFT and RIGHT swapped in labels and history): the
+        world and the task are symmetric, so this doubles the data for free."""
+        frame, egomap = self.frame[rows], self.egomap[rows]
+        ids, label = torch.from_numpy(self.ids[rows]), torch.from_numpy(self.label[rows])
+        if flip is not None and flip.any():
+            frame[flip] = frame[flip][:, :, ::-1]  # fancy indexing made copies: safe to edit
+            egomap[flip] = egomap[flip][:, :, ::-1]
+            f = torch.from_numpy(flip)
+            ids[f] = mirror_history_ids(ids[f], vocab)
+            label = torch.where(f & (label >= 2), 5 - label, label)  # LEFT 2 <-> RIGHT 3
+        return NavInput(torch.from_numpy(frame), torch.from_numpy(egomap), ids), label
 
     def save(self, path: str | Path) -> Path:
         path = Path(path)

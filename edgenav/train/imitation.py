@@ -40,6 +40,7 @@ class OptimConfig:
     warmup: int = 100
     grad_clip: float = 1.0
     log_every: int = 50
+    mirror: bool = True  # left-right mirrored samples (data.ImitationBuffer.batch)
 
 
 def class_weights(labels: np.ndarray, classes: int = 4) -> torch.Tensor:
@@ -117,7 +118,8 @@ def train_steps(
     for step in tqdm(steps, desc=f"{tag['stage']} round {tag['round']}", unit="step",
                      disable=None, leave=False):  # fmt: skip
         rows = rng.integers(0, len(buffer), cfg.batch)
-        inp, y = buffer.batch(rows)
+        flip = rng.random(cfg.batch) < 0.5 if cfg.mirror else None
+        inp, y = buffer.batch(rows, flip, lam.config.text.vocab_size)
         logits = lam(*inp.tensors())
         loss = multi_exit_loss(logits[:, -1], list(logits[:, :-1].unbind(1)), y, alphas, weight)
         opt.zero_grad(set_to_none=True)
