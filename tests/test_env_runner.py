@@ -63,3 +63,16 @@ def test_bad_arguments(dataset):
         run_episodes(dataset, dataset.episodes, Scripted(), num_envs=0)
     with pytest.raises(EdgeNavError, match="beta"):
         run_episodes(dataset, dataset.episodes, Scripted(), beta=1.5)
+
+
+def test_worker_processes_play_the_same_episodes_to_the_same_metrics(dataset):
+    """Env stepping in 2 worker processes: each episode once, in order, numbers unchanged."""
+    from edgenav.model.evaluate import ExpertBatchAgent
+
+    def play(workers):
+        recs = run_episodes(dataset, dataset.episodes, ExpertBatchAgent(), num_envs=4,
+                            config=EnvConfig(), beta=1.0, workers=workers)  # fmt: skip
+        return [(r.episode.episode_id, r.metrics, r.steps["action"]) for r in recs]
+
+    local = play(0)
+    assert play(2) == local and len(local) == len(dataset.episodes)

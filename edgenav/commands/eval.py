@@ -39,6 +39,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="trained LAM folder (default: the shipped one)")  # fmt: skip
     p.add_argument("--tau", type=float, default=None, help="override the calibrated tau (nats)")
     p.add_argument("--num-envs", type=int, default=32, help="parallel env slots")
+    p.add_argument("--workers", type=int, default=2,
+                   help="env processes stepping while the model acts (0: none)")  # fmt: skip
     p.add_argument("--out", type=Path, default=None, help="write per-episode/step tables here")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=run)
@@ -52,6 +54,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.num_envs < 1:
         raise EdgeNavError(f"--num-envs {args.num_envs}: must be >= 1")
+    if args.workers < 0:
+        raise EdgeNavError(f"--workers {args.workers}: must be >= 0")
     family = args.family or DEFAULT_FAMILY
     dataset = load_benchmark(args.split, family, args.seed)
     episodes = choose_episodes(dataset, args.episodes, args.seed)
@@ -62,7 +66,8 @@ def run(args: argparse.Namespace) -> int:
         lam = trained.model(args.variant)
     name = args.variant if args.agent == "lam" else args.agent
     result = evaluate(args.agent, episodes, dataset, lam=lam, policy=policy,
-                      num_envs=args.num_envs, seed=args.seed, desc=name)  # fmt: skip
+                      num_envs=args.num_envs, seed=args.seed, workers=args.workers,
+                      desc=name)  # fmt: skip
     summary = {"variant": name, **result.summary(args.seed), "split": args.split,
                "seed": args.seed, "family": family}  # fmt: skip
     if lam is not None:

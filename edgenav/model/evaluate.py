@@ -13,6 +13,7 @@ import csv
 import math
 import time
 from collections.abc import Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -115,10 +116,14 @@ def evaluate(
     policy=None,
     num_envs: int = 32,
     seed: int = 0,
+    workers: int = 2,
     desc: str | None = None,
 ) -> EvalResult:
     """``agent``: "lam" (needs ``lam`` and ``policy``), "oracle" (greedy geodesic expert),
-    "frontier" (the non-privileged expert) or "random"."""
+    "frontier" (the non-privileged expert) or "random".
+
+    ``workers`` env processes step one group of slots while the model acts for another (the
+    default 2 keeps both cores busy: one torch thread here, one env process at a time)."""
     beta, expert, num_layers = 0.0, "geodesic", None
     if agent == "lam":
         batch_agent = LAMAgent(lam, policy, num_envs)
@@ -130,10 +135,22 @@ def evaluate(
     else:
         raise EdgeNavError(f"unknown agent {agent!r}; valid: lam, oracle, frontier, random")
     t0 = time.perf_counter()
-    with torch.no_grad():
+    with torch.no_grad(), torch_threads(1 if workers else torch.get_num_threads()):
         records = run_episodes(dataset, episodes, batch_agent, num_envs, env_config(expert),
-                               beta=beta, seed=seed, desc=desc or agent)  # fmt: skip
+                               beta=beta, seed=seed, workers=workers,
+                               desc=desc or agent)  # fmt: skip
     return EvalResult(agent, records, num_layers, time.perf_counter() - t0)
+
+
+@contextmanager
+def torch_threads(n: int):
+    """Run with ``n`` intra-op threads, then restore the caller's setting."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def step_context(action: int, distance: float, clearance: float) -> str:

@@ -121,11 +121,17 @@ def collect(
     round_: int,
     num_envs: int = 32,
     seed: int = 0,
+    workers: int = 2,
 ) -> tuple[ImitationBuffer, list]:
-    """One DAgger round's data: (labelled states, episode records of the mixture policy)."""
+    """One DAgger round's data: (labelled states, episode records of the mixture policy).
+
+    Envs (and the expert) step in ``workers`` processes while the learner acts here."""
+    from edgenav.model.evaluate import torch_threads
+
     recorder = _Recorder(lam, round_)
     agent = _ExpertOnly() if beta >= 1.0 else LAMAgent(lam.eval(), make_policy("none"), num_envs)
-    with torch.no_grad():
+    with torch.no_grad(), torch_threads(1 if workers else torch.get_num_threads()):
         records = run_episodes(dataset, episodes, agent, num_envs, env_config, label=recorder,
-                               beta=beta, seed=seed, desc=f"dagger round {round_}")  # fmt: skip
+                               beta=beta, seed=seed, workers=workers,
+                               desc=f"dagger round {round_}")  # fmt: skip
     return recorder.buffer(), records
