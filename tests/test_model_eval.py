@@ -1,4 +1,4 @@
-"""`edgenav eval` on the shipped trained LAM: the JSON contract, paired episodes, outputs, errors."""
+"""`edgenav eval` on the shipped LAM: the JSON contract, paired episodes, outputs, errors."""
 
 import json
 import math

@@ -69,7 +69,7 @@ def test_nano_export_matches_torch_in_onnxruntime(tmp_path, variant):
     manifest = json.loads(manifest_path.read_text())
 
     decoders = [s for s in manifest["segments"] if s["role"] == "decoder"]
-    assert [s["layers"] for s in decoders] == [[i] for i in range(1, 33)]
+    assert [s["layers"] for s in decoders] == [[i] for i in range(1, 25)]
     exits = [
         (s["name"], s["after_layer"]) for s in manifest["segments"] if s["role"] == "exit_head"
     ]
@@ -122,7 +122,7 @@ def test_cli_export_merged_qlora_with_trained_adapters(tmp_path, capsys):
         (["--variant", "int4"], "unknown variant 'int4'; valid: fp16, deer-vla"),
         (["--variant", "fp16", "--merge-lora"], "'fp16' has no LoRA adapters"),
         (["--variant", "fp16", "--scale", "70b"], "invalid choice: '70b'"),
-        (["--variant", "fp16", "--checkpoint", "CKPT"], "the config needs [384, 128]"),
+        (["--variant", "fp16", "--checkpoint", "CKPT"], "the config needs [192, 64]"),
         (["--variant", "fp16", "--scale", "openvla-7b", "--checkpoint", "CKPT"], "weighted scale"),
         (
             ["--variant", "gptq-4bit", "--scale", "openvla-7b", "--calib-episodes", "x.json.gz"],
@@ -132,7 +132,7 @@ def test_cli_export_merged_qlora_with_trained_adapters(tmp_path, capsys):
 )
 def test_cli_bad_input_exit_2(tmp_path, capsys, argv, message):
     bad = build_lam("nano").state_dict()
-    bad["backbone.layers.0.mlp.up_proj.weight"] = torch.zeros(3, 128)
+    bad["backbone.layers.0.mlp.up_proj.weight"] = torch.zeros(3, 64)
     from safetensors.torch import save_file
 
     save_file({k: v.contiguous() for k, v in bad.items()}, tmp_path / "bad.safetensors")
@@ -159,9 +159,11 @@ def test_openvla_7b_weightless_qe_memory_is_params_times_bits(tmp_path):
     manifest = json.loads(export_variant("edgenav-qe", "openvla-7b", tmp_path).read_text())
     decoder = next(s for s in manifest["segments"] if s["role"] == "decoder")
     assert decoder["layers"] == list(range(1, 33)) and manifest["tokens"] == {
-        "vision": 256,
-        "prompt": 6,
+        "vision": 256 + 4,  # OpenVLA's patches + the egomap tower's merged tokens
+        "prompt": 3,
     }
+    vision = onnx.load(tmp_path / "vision.onnx")
+    assert {"pixels", "egomap"} <= {i.name for i in vision.graph.input}  # the map is priced
     assert {s["onnx"] for s in manifest["segments"] if s["role"] == "exit_head"} == {
         "exit_head.onnx"
     }

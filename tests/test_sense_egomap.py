@@ -60,12 +60,28 @@ def test_turning_rotates_the_crop_with_the_agent():
     assert len(cols) > 10 and np.all(np.abs(right_m - 2.0) <= 0.25)
 
 
-def test_frontier_is_the_edge_of_what_was_seen():
+def test_the_plan_channel_leads_to_the_frontier_and_never_beyond_the_wall():
     m = EgoMap()
     m.update(wall_frame())
-    points, labels = m.frontier()
-    assert len(points) == len(labels) > 0
-    assert np.all(points[:, 0] < 2.1)  # nothing beyond the wall is explored, so no frontier
+    plan = channel(m.crop(), "plan")
+    centre = m.config.size // 2
+    assert plan[centre, centre] > 0 and m.plan is not None and not m.plan.look
+    rows, cols = np.nonzero(plan)
+    ahead_m = (centre - rows - 0.5) * m.config.scales_m[0]
+    assert ahead_m.max() < 2.1  # nothing beyond the wall is explored, so no plan there
+    assert plan.max() > plan[centre, centre]  # brighter towards the frontier
+
+
+def test_a_blocked_forward_step_marks_an_obstacle_ahead():
+    m = EgoMap()
+    obs = wall_frame()
+    obs["depth"][:] = 0.0  # too close to see: only odometry tells
+    m.update(obs)
+    before = channel(m.crop(), "obstacle").copy()
+    m.update(obs)  # same pose again after a step: the forward was blocked
+    after = channel(m.crop(), "obstacle")
+    centre = m.config.size // 2
+    assert not before[centre - 2, centre] and after[centre - 2, centre] == 255
 
 
 def test_config_and_missing_sensors_are_one_line_errors():
@@ -88,5 +104,5 @@ def test_env_adds_the_map_to_its_observations_and_space(dataset):
     for action in (TURN_LEFT, MOVE_FORWARD):
         assert env.observation_space.contains(obs)
         obs, *_ = env.step(action)
-    assert obs["egomap"].shape == (32, 32, 14) and channel(obs["egomap"], "explored").any()
+    assert obs["egomap"].shape == (32, 32, 16) and channel(obs["egomap"], "explored").any()
     assert "egomap" not in ObjectNavEnv(dataset).reset(seed=0)[0]  # off by default

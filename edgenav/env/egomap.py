@@ -25,17 +25,20 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import ndimage
 
 from edgenav.env.render import CameraConfig
 from edgenav.errors import EdgeNavError
 
-CHANNELS = ("explored", "obstacle", "visited", "red", "green", "blue", "height")
+CHANNELS = ("explored", "obstacle", "visited", "red", "green", "blue", "height", "plan")
+LAYER_CHANNELS = len(CHANNELS) - 1  # accumulated per scale; "plan" is recomputed every step
 FLOOR_MAX_M = 0.08  # points below this height are floor (the floor is at 0 exactly)
 OBSTACLE_BAND_M = (0.08, 1.6)  # what blocks a 0.88 m agent; higher points are lintels/wall tops
 COLOUR_MAX_M = 2.0  # highest point whose colour is kept (the ceiling is at 2.5 m)
 HEIGHT_SCALE_M = 2.0  # height channel: 255 = 2 m
 VISITED_RADIUS_M = 0.2  # the agent's own footprint (radius 0.18 m)
+PLAN_RANGE_M = 12.0  # plan channel: 255 at the frontier, falling to 0 this far (path cost) away
+BUMP_AHEAD_M = 0.3  # a blocked forward step marks the map cell this far ahead as an obstacle
+FULL_STEP_M = 0.245  # a forward step that moved less than this (heading unchanged) was blocked
 CARVE_STEP_M = 0.1  # spacing of the free samples carved along a column's floor ray
 
 
@@ -48,6 +51,7 @@ class EgoMapConfig:
     scales_m: tuple[float, ...] = (0.2, 0.6)
     extent_m: float = 48.0  # side of the accumulated map around the start (scenes are < 20 m)
     pixel_stride: int = 2  # every 2nd row and column of the depth image is lifted
+    plan: bool = True  # compute the frontier plan (explore.py) every update
 
     def __post_init__(self) -> None:
         if self.size < 4 or self.size % 2:
@@ -89,7 +93,7 @@ class _Layer:
         self.cell_m = cell_m
         self.n = int(math.ceil(extent_m / cell_m))
         self.half = self.n // 2
-        self.planes = np.zeros((self.n + 1, self.n + 1, len(CHANNELS)), np.uint8)  # +1: sink
+        self.planes = np.zeros((self.n + 1, self.n + 1, LAYER_CHANNELS), np.uint8)  # +1: sink
         self.height = np.full((self.n + 1, self.n + 1), -1.0, np.float32)  # -1: nothing seen
         k = int(math.ceil(VISITED_RADIUS_M / cell_m))
         rr, cc = np.mgrid[-k : k + 1, -k : k + 1]
@@ -139,6 +143,11 @@ class _Layer:
         planes[fr, fc, 0] = 255
         self._clear_sink()
         self._grow(np.concatenate([r, fr]), np.concatenate([c, fc]))
+
+    def block(self, fwd: float, right: float) -> None:
+        r, c = self.index(np.array([fwd]), np.array([right]))
+        self.planes[r, c, :2] = 255
+        self._clear_sink()
 
     def visit(self, fwd: float, right: float) -> None:
         r0, c0 = self.index(np.array([fwd]), np.array([right]))
@@ -190,7 +199,8 @@ class EgoMap:
 
     def reset(self) -> None:
         self.layers = [_Layer(s, self.config.extent_m) for s in self.config.scales_m]
-        self.pose = (0.0, 0.0, 0.0)  # forward, right, heading (episode frame)
+        self.pose: tuple[float, float, float] | None = None  # forward, right, heading
+        self.plan = None  # explore.ExplorePlan of the last update (None: nothing to explore)
 
     def update(self, obs: dict) -> None:
         """Fold one observation (Habitat keys: depth, rgb, gps, compass) into the map."""
@@ -199,12 +209,29 @@ class EgoMap:
             raise EdgeNavError(f"egomap needs observation keys {missing}")
         fwd0, right0 = (float(v) for v in np.asarray(obs["gps"]).reshape(2))
         theta = float(np.asarray(obs["compass"]).reshape(()))
+        bumped = self._bumped(fwd0, right0, theta)
         self.pose = (fwd0, right0, theta)
         points = self._lift(np.asarray(obs["depth"])[..., 0], np.asarray(obs["rgb"]))
         points.to_episode(fwd0, right0, theta)
         for layer in self.layers:
             layer.add(points)
             layer.visit(fwd0, right0)
+            if bumped:
+                layer.block(fwd0 + BUMP_AHEAD_M * math.cos(theta),
+                            right0 - BUMP_AHEAD_M * math.sin(theta))  # fmt: skip
+        if self.config.plan:
+            from edgenav.env.explore import plan_explore
+
+            self.plan = plan_explore(self)
+
+    def _bumped(self, fwd: float, right: float, theta: float) -> bool:
+        """Odometry says a forward step was blocked: the heading did not change (no turn) and
+        the position moved less than a full step. What blocked it is nearer than the camera's
+        minimum depth, so the map learns of it only this way (a robot's bumper)."""
+        if self.pose is None:
+            return False
+        f, r, t = self.pose
+        return abs(theta - t) < 1e-6 and math.hypot(fwd - f, right - r) < FULL_STEP_M
 
     def _lift(self, depth: np.ndarray, rgb: np.ndarray) -> _Points:
         """Camera-frame points: obstacles and object tops from a sparse pixel grid, free floor
@@ -246,32 +273,20 @@ class EgoMap:
         """[S, S, C] uint8: every scale's channels around the agent, heading up."""
         fwd0, right0, theta = self.pose
         c, s = math.cos(theta), math.sin(theta)
+        fine = self.layers[0]
         out = []
         for layer in self.layers:
             p = self._crop_fwd * layer.cell_m
             q = self._crop_right * layer.cell_m
-            r, col = layer.index(fwd0 + p * c + q * s, right0 - p * s + q * c)
+            fwd, right = fwd0 + p * c + q * s, right0 - p * s + q * c
+            r, col = layer.index(fwd, right)
             out.append(layer.planes[r, col])
+            out.append(self._plan_channel(*fine.index(fwd, right))[..., None])
         return np.concatenate(out, axis=-1)
 
-    def frontier(self, layer: int = 0, min_cells: int = 3) -> tuple[np.ndarray, np.ndarray]:
-        """Frontier cells of one scale: explored-free cells next to unexplored ones, in
-        4-connected clusters of at least ``min_cells`` (smaller specks are sampling gaps).
-
-        Returns (episode-frame (forward, right) cell centres [K, 2], cluster label [K])."""
-        lay = self.layers[layer]
-        rows, cols = lay.window()
-        known, obstacle = lay.explored[rows, cols], lay.obstacle[rows, cols]
-        free = known & ~obstacle
-        cross = ndimage.generate_binary_structure(2, 1)  # 4-neighbours: walls drawn as 4-chains
-        unknown_near = ndimage.binary_dilation(~known, structure=cross)  # do not leak diagonally
-        front = free & unknown_near
-        labels, n = ndimage.label(front, structure=np.ones((3, 3), bool))
-        if n == 0:
-            return np.zeros((0, 2)), np.zeros(0, np.int64)
-        sizes = np.bincount(labels.ravel())
-        keep = (sizes >= min_cells)[labels] & front
-        r, c = np.nonzero(keep)
-        r0, c0 = rows.start - lay.half + 0.5, cols.start - lay.half + 0.5
-        centres = np.stack([r + r0, c + c0], 1) * lay.cell_m
-        return centres, labels[r, c]
+    def _plan_channel(self, r: np.ndarray, c: np.ndarray) -> np.ndarray:
+        if self.plan is None or self.plan.look:
+            return np.zeros(r.shape, np.uint8)
+        d = self.plan.at_cells(r, c)
+        value = np.clip(1.0 - d / PLAN_RANGE_M, 0.0, 1.0) * 254 + 1  # 1..255 where reachable
+        return np.where(np.isfinite(d), value, 0).astype(np.uint8)

@@ -37,8 +37,6 @@ VIEW_POINT_STRIDE = 2  # cells: view points on a 0.1 m grid
 SIGHT_STEP_CELLS = 0.5  # line-of-sight samples per cell along a ray
 
 NEIGHBOUR_RADIUS = 3  # moves up to 3 cells away: 32-connected (2 would be 16-connected)
-COARSE = 2  # the coarse lattice (per-step fields): 2 x 2 scene cells, 10 cm
-SNAP_M = 0.3  # a point snaps to coarse navigable space no farther than this
 
 
 @lru_cache
@@ -101,52 +99,6 @@ class GoalField:
     view_points: dict[int, np.ndarray]  # instance id -> int [K, 2] (row, col) cells
 
 
-@dataclass(frozen=True)
-class Lattice:
-    """A grid ``distance_at`` can read: world (x, z) of cell (0, 0)'s corner and cell size."""
-
-    origin_xz: tuple[float, float]
-    cell_m: float
-
-
-class CoarseNav:
-    """The scene's navigable grid at ``COARSE`` x its cell size (a coarse cell is navigable
-    when all its fine cells are), with the graph and a nearest-navigable-cell index."""
-
-    def __init__(self, scene: Scene, k: int = COARSE):
-        rows, cols = (n // k for n in scene.shape)
-        nav = scene.navigable[: rows * k, : cols * k].reshape(rows, k, cols, k).all(axis=(1, 3))
-        self.navigable = nav
-        self.lattice = Lattice(scene.origin_xz, scene.cell_m * k)
-        graph, self.index = grid_graph(nav, self.lattice.cell_m)
-        self.graph = (graph + graph.T).tocsr()  # both directions stored: no per-call symmetrise
-        dist, (nr, nc) = ndimage.distance_transform_edt(~nav, return_indices=True)
-        self.snap_dist, self.snap_r, self.snap_c = dist * self.lattice.cell_m, nr, nc
-
-    def snap(self, x: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(cells [K, 2], ok [K]): the navigable coarse cell nearest to each world point;
-        ``ok`` is False for points off the grid or farther than SNAP_M from navigable space."""
-        ox, oz = self.lattice.origin_xz
-        r = np.floor((z - oz) / self.lattice.cell_m).astype(np.int64)
-        c = np.floor((x - ox) / self.lattice.cell_m).astype(np.int64)
-        rows, cols = self.navigable.shape
-        ok = (r >= 0) & (r < rows) & (c >= 0) & (c < cols)
-        r, c = np.where(ok, r, 0), np.where(ok, c, 0)
-        ok &= self.snap_dist[r, c] <= SNAP_M
-        return np.stack([self.snap_r[r, c], self.snap_c[r, c]], 1), ok
-
-    def field(self, sources: np.ndarray, limit: float = np.inf) -> np.ndarray:
-        """metres to the nearest of ``sources`` (coarse cells); inf where unreachable or
-        farther than ``limit`` (the search stops there, which is what makes it cheap)."""
-        dist = np.full(self.navigable.shape, np.inf, np.float32)
-        nodes = np.unique(self.index[sources[:, 0], sources[:, 1]])
-        nodes = nodes[nodes >= 0]
-        if len(nodes):
-            d = dijkstra(self.graph, directed=True, indices=nodes, min_only=True, limit=limit)
-            dist[self.navigable] = d
-        return dist
-
-
 @dataclass
 class NavGrid:
     """Per-scene geodesic machinery: graph, line-of-sight grid, view points, goal fields."""
@@ -157,11 +109,6 @@ class NavGrid:
     @cached_property
     def _graph(self) -> tuple[csr_matrix, np.ndarray]:
         return grid_graph(self.scene.navigable, self.scene.cell_m)
-
-    @cached_property
-    def coarse(self) -> CoarseNav:
-        """The 10 cm lattice for fields recomputed every step (the frontier expert's)."""
-        return CoarseNav(self.scene)
 
     @cached_property
     def sight(self) -> np.ndarray:

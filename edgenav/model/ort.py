@@ -32,14 +32,17 @@ class OrtLAM:
     def _run(self, name: str, **feeds: np.ndarray) -> list[np.ndarray]:
         return self.sessions[name].run(None, feeds)
 
-    def logits(self, lam: NavLAM, pixels: torch.Tensor, ids: torch.Tensor) -> torch.Tensor:
+    def logits(
+        self, lam: NavLAM, pixels: torch.Tensor, ids: torch.Tensor, egomap: torch.Tensor
+    ) -> torch.Tensor:
         """``lam`` supplies only the rotary tables and shapes (host-side constants)."""
         cos, sin = (t.numpy() for t in lam.backbone.rope(lam.seq_len))
         text = lam.config.text
         empty = np.zeros((1, text.num_key_value_heads, 0, text.head_dim), np.float32)
         rows = []
         for i in range(pixels.shape[0]):
-            vis = self._run("vision", pixels=pixels[i : i + 1].numpy())[0]
+            vis = self._run("vision", pixels=pixels[i : i + 1].numpy(),
+                            egomap=egomap[i : i + 1].numpy())[0]  # fmt: skip
             emb = self._run("embed", input_ids=ids[i : i + 1].numpy())[0]
             h = np.concatenate([vis, emb], axis=1)
             heads = []
