@@ -170,7 +170,7 @@ def test_bad_vla_config_names_the_nested_key(tmp_path):
     raw = json.loads(CONFIG_DIR.joinpath("openvla-7b.json").read_text())
     raw["projector_config"]["input_dim"] = 2048
     path.write_text(json.dumps(raw))
-    with pytest.raises(EdgeNavError, match="input_dim=2048 != 2176"):
+    with pytest.raises(EdgeNavError, match="input_dim=2048 != encoder width 2176"):
         load_arch(path)
 
 

@@ -7,6 +7,7 @@ import pytest
 import torch
 from test_model_common import one_thread  # noqa: F401  (autouse fixture)
 
+from edgenav.env.egomap import CHANNELS
 from edgenav.errors import EdgeNavError
 from edgenav.model.exits import entropy
 from edgenav.model.lam import NAV_TOKENS, PROMPT_TOKENS, build_lam, prompt_ids, random_observations
@@ -73,7 +74,8 @@ def test_batch_equals_single_steps(lam):
 def test_inputs_shape_and_tokens(lam, batch):
     pixels, ids, egomap = batch
     assert pixels.shape == (8, 4, 64, 64) and -1.0 <= pixels.min() and pixels.max() <= 1.0
-    assert egomap.shape == (8, 14, 32, 32) and -1.0 <= egomap.min() and egomap.max() <= 1.0
+    assert egomap.shape == (8, len(CHANNELS) * 2, 32, 32)
+    assert -1.0 <= egomap.min() and egomap.max() <= 1.0
     assert ids.shape == (8, PROMPT_TOKENS) and lam.seq_len == 4 + 4 + PROMPT_TOKENS
     ids = prompt_ids(torch.tensor([[5]]), torch.tensor([[-1, 0, 1, 3]]), 1024)
     base = 1024 - NAV_TOKENS

@@ -70,7 +70,7 @@ def test_mirrored_batch_swaps_left_and_right(tiny):
     assert torch.equal(ym, swap[y])
     again, _ = ImitationBuffer(
         mirrored.frame.numpy(), mirrored.egomap.numpy(), mirrored.ids.numpy(),
-        ym.numpy(), np.zeros(8, np.int64),
+        ym.numpy(), np.zeros(8, np.int64), np.zeros(8, bool),
     ).batch(rows, flip, vocab=1024)  # fmt: skip
     assert torch.equal(again.ids, plain.ids)  # mirroring twice is the identity
 

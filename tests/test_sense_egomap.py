@@ -69,7 +69,12 @@ def test_the_plan_channel_leads_to_the_frontier_and_never_beyond_the_wall():
     rows, cols = np.nonzero(plan)
     ahead_m = (centre - rows - 0.5) * m.config.scales_m[0]
     assert ahead_m.max() < 2.1  # nothing beyond the wall is explored, so no plan there
-    assert plan.max() > plan[centre, centre]  # brighter towards the frontier
+    assert len(np.unique(plan[plan > 0])) > 3  # a path-cost field, not a mask
+    seen = channel(m.crop(), "explored") > 0
+    brightest = np.argwhere(plan == plan.max())
+    near_unseen = [not seen[max(r - 1, 0) : r + 2, max(c - 1, 0) : c + 2].all()
+                   for r, c in brightest]  # fmt: skip
+    assert any(near_unseen)  # brightest at the frontier: next to what was never seen
 
 
 def test_a_blocked_forward_step_marks_an_obstacle_ahead():

@@ -89,7 +89,8 @@ def plan_explore(egomap: EgoMap) -> ExplorePlan | None:
     """The explore plan for the map's current pose; None when nothing is left to explore."""
     lay = egomap.layers[0]
     rows, cols = lay.window(margin=2)
-    known, obstacle = lay.explored[rows, cols], lay.obstacle[rows, cols]
+    planes = lay.planes[rows, cols]
+    known, obstacle, visited = planes[..., 0] > 0, planes[..., 1] > 0, planes[..., 2] > 0
     fwd, right, theta = egomap.pose
     ar = int(math.floor(fwd / lay.cell_m)) + lay.half - rows.start
     ac = int(math.floor(right / lay.cell_m)) + lay.half - cols.start
@@ -99,7 +100,7 @@ def plan_explore(egomap: EgoMap) -> ExplorePlan | None:
     free[ar, ac] = True  # the agent stands on free space even when it is next to a wall
     near_wall = ndimage.binary_dilation(obstacle, structure=np.ones((3, 3), bool))
     cost = np.where(near_wall, NEAR_WALL_COST, 1.0)
-    front = _frontier(free, known)
+    front, labels = _frontier(free, known)
     if not front.any():
         return None
     graph, index = grid_graph8(free, cost, lay.cell_m)
@@ -108,7 +109,7 @@ def plan_explore(egomap: EgoMap) -> ExplorePlan | None:
     d = d_agent[index[fr, fc]]
     if not np.isfinite(d).any():
         return None
-    looked = _near_trail(lay.visited[rows, cols], lay.cell_m)[fr, fc]
+    looked = _near_trail(visited, lay.cell_m)[fr, fc]
     if not (np.isfinite(d) & ~looked).any():  # only frontiers right beside the trail: look
         return ExplorePlan(np.full(free.shape, np.inf, np.float32), rows.start, cols.start, True)
     centre_f = (fr + rows.start - lay.half + 0.5) * lay.cell_m
@@ -116,7 +117,6 @@ def plan_explore(egomap: EgoMap) -> ExplorePlan | None:
     bearing = np.arctan2(-(centre_r - right), centre_f - fwd)  # left is positive, as yaw
     turn = np.abs((bearing - theta + math.pi) % (2 * math.pi) - math.pi)
     best = int(np.argmin(np.where(~looked, d + TURN_COST_M * turn, np.inf)))
-    labels = ndimage.label(front, structure=np.ones((3, 3), bool))[0]
     cr, cc = np.nonzero(labels == labels[fr[best], fc[best]])
     field = np.full(free.shape, np.inf, np.float32)
     field[free] = dijkstra(graph, indices=np.unique(index[cr, cc]), min_only=True)
@@ -129,10 +129,11 @@ def _near_trail(visited: np.ndarray, cell_m: float) -> np.ndarray:
     return ndimage.binary_dilation(visited, structure=yy**2 + xx**2 <= k * k)
 
 
-def _frontier(free: np.ndarray, known: np.ndarray) -> np.ndarray:
+def _frontier(free: np.ndarray, known: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(frontier mask, cluster labels): specks under MIN_FRONTIER_CELLS dropped."""
     cross = ndimage.generate_binary_structure(2, 1)
     front = free & ndimage.binary_dilation(~known, structure=cross)
     labels, n = ndimage.label(front, structure=np.ones((3, 3), bool))
     if n == 0:
-        return front
-    return (np.bincount(labels.ravel()) >= MIN_FRONTIER_CELLS)[labels] & front
+        return front, labels
+    return (np.bincount(labels.ravel()) >= MIN_FRONTIER_CELLS)[labels] & front, labels

@@ -75,13 +75,20 @@ def multi_exit_loss(
     exit_logits: Sequence[torch.Tensor],
     targets: torch.Tensor,
     alphas: Sequence[float],
-    class_weight: torch.Tensor | None = None,
+    sample_weight: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """L_final + sum_k alpha_k L_exit,k with cross-entropy on expert actions (optionally
-    class-weighted, e.g. to keep the rare STOP from being drowned by FORWARD)."""
+    """L_final + sum_k alpha_k L_exit,k: cross-entropy on expert actions, each sample's term
+    optionally weighted (a weighted mean, e.g. inflection weighting)."""
     if len(alphas) != len(exit_logits):
         raise EdgeNavError(f"{len(alphas)} exit weights for {len(exit_logits)} exit heads")
-    loss = F.cross_entropy(final_logits, targets, weight=class_weight)
+
+    def ce(logits):
+        per = F.cross_entropy(logits, targets, reduction="none")
+        if sample_weight is None:
+            return per.mean()
+        return (per * sample_weight).sum() / sample_weight.sum()
+
+    loss = ce(final_logits)
     for alpha, logits in zip(alphas, exit_logits, strict=True):
-        loss = loss + alpha * F.cross_entropy(logits, targets, weight=class_weight)
+        loss = loss + alpha * ce(logits)
     return loss

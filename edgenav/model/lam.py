@@ -52,9 +52,14 @@ PROMPT_TOKENS = 3  # BOS, goal, history
 BOS = 1  # Llama's BOS id
 NAV_TOKENS = NUM_CATEGORIES + HISTORY_IDS  # goal ids, then one id per action history
 EGOMAP = EgoMapConfig()  # the map the LAM is built for (the env's default map)
-MAP_TOWER = ViTConfig(  # small at every scale: the map is a coarse, low-entropy image
+# Small at every scale: the map is a coarse, low-entropy image. 4 x 4-cell patches, merged 4 x 4
+# into 4 tokens (Qwen2-VL's concat merger): with 8-cell patches pooled 2 x 2 the agent sat on the
+# corner of four patches and the student learned nothing from the map (val accuracy with the map
+# zeroed unchanged); with 4-cell patches a map-only student reaches 0.94 on held-out expert steps
+# after 100 steps (a small CNN: 0.98), the same 4 prefill tokens either way.
+MAP_TOWER = ViTConfig(
     hidden_size=64, num_hidden_layers=2, num_attention_heads=2, intermediate_size=256,
-    image_size=EGOMAP.size, patch_size=8, num_channels=EGOMAP.channels, pool_grid=2,
+    image_size=EGOMAP.size, patch_size=4, num_channels=EGOMAP.channels, pool_grid=2,
     pool_mode="concat", name="egomap-vit",
 )  # fmt: skip
 

@@ -42,10 +42,16 @@ def decoder_layer_bytes(layer: nn.Module, weights: str, float_bytes: int) -> int
     return body + other_fb * (_params(layer) - linear_params)
 
 
+def _vision_modules(flat: NavLAM) -> list[nn.Module]:
+    """The frame towers and projector, and the map tower and its projector where there is one."""
+    parts = [flat.vision, flat.projector]
+    return parts + [getattr(flat, n) for n in ("map_vision", "map_projector") if hasattr(flat, n)]
+
+
 def expected_weight_bytes(flat: NavLAM, weights: str, float_bytes: int) -> dict[str, int]:
     """Stored bytes per role for the float (dequantized-view) model of a variant."""
     return {
-        "vision": 2 * (_params(flat.vision) + _params(flat.projector)),
+        "vision": 2 * sum(map(_params, _vision_modules(flat))),
         "embed": 2 * _params(flat.backbone.embed_tokens),
         "decoder": sum(
             decoder_layer_bytes(lay, weights, float_bytes) for lay in flat.backbone.layers

@@ -19,7 +19,9 @@ edgenav-qe are NF4(stage 1) + the stage-2 adapters and heads.
 
 from __future__ import annotations
 
+import hashlib
 import json
+import warnings
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -29,12 +31,17 @@ import torch
 
 from edgenav.errors import EdgeNavError
 from edgenav.model.checkpoint import load_state, read_state
-from edgenav.model.lam import NavInput, NavLAM
+from edgenav.model.lam import NavInput, NavLAM, build_lam
 from edgenav.model.policies import EntropyExit, ExitPolicy, StaticExit, make_policy
 from edgenav.model.variants import Batches, build_variant, get_variant, is_lora_key
+from edgenav.paths import cache_root
+from edgenav.quant.checkpoint import load_quantized, save_quantized
 
 SHIPPED = Path(__file__).resolve().parents[1] / "data" / "lam"
 FILES = ("lam.json", "stage1.safetensors", "stage2.safetensors", "calib.npz")
+CALIBRATED = ("gptq4", "w8a8")  # weight formats calibrated on data (cached after the first build)
+_ROOT = Path(__file__).resolve().parents[1]
+QUANT_CODE = tuple(_ROOT / p for p in ("quant/gptq.py", "quant/int8.py", "model/variants.py"))
 
 
 @dataclass(frozen=True)
@@ -81,11 +88,17 @@ class TrainedLAM:
         ]  # fmt: skip
 
     def model(self, variant: str) -> NavLAM:
-        """The variant's LAM built from this folder (eval mode)."""
+        """The variant's LAM built from this folder (eval mode).
+
+        GPTQ and INT8 calibration take tens of seconds on a CPU, so their result is cached in
+        ``$EDGENAV_CACHE/trained`` keyed by the checkpoint, the calibration inputs and the
+        quantization code; a damaged cache file is rebuilt."""
         spec = get_variant(variant)
-        calib = self.calibration() if spec.weights in ("gptq4", "w8a8") else None
-        lam = build_variant(spec.name, self.meta["arch"], str(self.root / "stage1.safetensors"),
-                            calib=calib, exit_layers=self.meta["exit_layers"])  # fmt: skip
+        if spec.weights in CALIBRATED:
+            lam = self._calibrated(spec)
+        else:
+            lam = build_variant(spec.name, self.meta["arch"], str(self.stage1),
+                                exit_layers=self.meta["exit_layers"])  # fmt: skip
         if spec.adapters == "lora":
             path = self.root / "stage2.safetensors"
             state = read_state(path)
@@ -93,6 +106,30 @@ class TrainedLAM:
             if not any(is_lora_key(k) for k in state):
                 raise EdgeNavError(f"{path}: holds no LoRA adapters")
         return lam.eval()
+
+    @property
+    def stage1(self) -> Path:
+        return self.root / "stage1.safetensors"
+
+    def _calibrated(self, spec) -> NavLAM:
+        key = hashlib.sha256()
+        for part in (self.stage1, self.root / "calib.npz", *QUANT_CODE):
+            key.update(part.read_bytes())
+        key.update(f"{spec.weights}/{self.meta['exit_layers']}".encode())
+        path = cache_root() / "trained" / f"{spec.weights}-{key.hexdigest()[:24]}.safetensors"
+        if path.is_file():
+            try:
+                lam = load_quantized(build_lam(self.meta["arch"], self.meta["exit_layers"]), path)
+                lam.variant = spec
+                return lam
+            except (EdgeNavError, RuntimeError, KeyError) as err:
+                warnings.warn(f"rebuilding damaged cache file {path} ({err})", stacklevel=2)
+        layers = self.meta["exit_layers"]
+        lam = build_variant(spec.name, self.meta["arch"], str(self.stage1),
+                            calib=self.calibration(), exit_layers=layers)  # fmt: skip
+        path.parent.mkdir(parents=True, exist_ok=True)
+        save_quantized(lam, path)
+        return lam
 
     def policy(self, variant: str, tau: float | None = None) -> ExitPolicy:
         """The variant's exit policy with the calibrated tau / thresholds (``tau`` overrides)."""

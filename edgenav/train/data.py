@@ -27,7 +27,7 @@ from edgenav.model.lam import NavInput, NavLAM, mirror_history_ids
 from edgenav.model.policies import make_policy
 from orin_emu.atomic import atomic_path
 
-FIELDS = ("frame", "egomap", "ids", "label", "round")
+FIELDS = ("frame", "egomap", "ids", "label", "round", "inflection")
 
 
 @dataclass
@@ -39,12 +39,13 @@ class ImitationBuffer:
     ids: np.ndarray
     label: np.ndarray
     round: np.ndarray
+    inflection: np.ndarray  # bool: the expert's label differs from the last executed action
 
     @classmethod
     def empty(cls) -> ImitationBuffer:
         z = np.zeros
         return cls(z((0, 1, 1, 1), np.uint8), z((0, 1, 1, 1), np.uint8), z((0, 1), np.int64),
-                   z(0, np.int64), z(0, np.int64))  # fmt: skip
+                   z(0, np.int64), z(0, np.int64), z(0, bool))  # fmt: skip
 
     def __len__(self) -> int:
         return len(self.label)
@@ -95,8 +96,9 @@ class _Recorder:
     def __call__(self, obs: dict, slots: list[int], expert: np.ndarray) -> None:
         inp = self.lam.preprocess(obs)
         n = len(expert)
+        turn = expert != obs["prev_actions"][:, -1]
         self.parts.append(ImitationBuffer(inp.frame.numpy(), inp.egomap.numpy(), inp.ids.numpy(),
-                                          expert.copy(), np.full(n, self.round)))  # fmt: skip
+                                          expert.copy(), np.full(n, self.round), turn))  # fmt: skip
 
     def buffer(self) -> ImitationBuffer:
         return ImitationBuffer.empty().extend(self.parts)

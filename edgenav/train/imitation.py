@@ -4,8 +4,10 @@ Loss: L_final + sum_k alpha_k L_exit,k (``exits.multi_exit_loss``) with alpha_k 
 (``exits.exit_weights``: 0.75, 0.5, 0.25 for exits 6, 12, 18 of 24). Shallow heads weigh most
 because the entropy gate relies on them most and they are the hardest to make confident; all
 heads train the backbone jointly (detaching them would protect the final head but weaken early
-exits). Classes are weighted by 1 / sqrt(frequency) (normalised to mean 1 over the data): STOP
-is ~1% of the labels but decides success, and plain frequencies would drown it in FORWARD.
+exits). Steps where the expert changes its action are weighted ``inflection`` x (Habitat-Web's
+inflection weighting, Ramrakhya et al. 2022): they are the decisions (turn here, stop here), and
+runs of the same action would otherwise dominate the loss. Classes are NOT re-weighted: up-
+weighting the rare STOP moves the decision boundary, and one premature STOP ends an episode.
 
 Progress: a tqdm bar with rate and ETA; every ``log_every`` steps a CSV row (and TensorBoard
 scalars when tensorboard is installed) beside the checkpoint.
@@ -36,18 +38,12 @@ class OptimConfig:
 
     lr: float = 2e-3  # assumption: a 1.7M-parameter model from scratch tolerates a high rate
     weight_decay: float = 0.01
-    batch: int = 256
+    batch: int = 128
     warmup: int = 100
     grad_clip: float = 1.0
     log_every: int = 50
     mirror: bool = True  # left-right mirrored samples (data.ImitationBuffer.batch)
-
-
-def class_weights(labels: np.ndarray, classes: int = 4) -> torch.Tensor:
-    """1 / sqrt(frequency), normalised so the mean weight over the labels is 1."""
-    freq = np.bincount(labels, minlength=classes).astype(np.float64) / max(1, len(labels))
-    w = np.where(freq > 0, 1.0 / np.sqrt(np.maximum(freq, 1e-12)), 0.0)
-    return torch.tensor(w / max(1e-12, float((freq * w).sum())), dtype=torch.float32)
+    inflection: float = 3.0  # weight of steps where the expert's action changes
 
 
 class CurveLog:
@@ -112,7 +108,6 @@ def train_steps(
     """SGD steps ``steps`` (a range of global step numbers, so a resumed run continues the
     count) on uniformly drawn minibatches; returns the last logged row."""
     lam.train()
-    weight = class_weights(buffer.label)
     alphas = exit_weights(lam.exit_layers, lam.num_layers)
     row, acc, t0, seen = {}, [], time.perf_counter(), 0
     for step in tqdm(steps, desc=f"{tag['stage']} round {tag['round']}", unit="step",
@@ -120,8 +115,9 @@ def train_steps(
         rows = rng.integers(0, len(buffer), cfg.batch)
         flip = rng.random(cfg.batch) < 0.5 if cfg.mirror else None
         inp, y = buffer.batch(rows, flip, lam.config.text.vocab_size)
+        w = torch.where(torch.from_numpy(buffer.inflection[rows]), cfg.inflection, 1.0)
         logits = lam(*inp.tensors())
-        loss = multi_exit_loss(logits[:, -1], list(logits[:, :-1].unbind(1)), y, alphas, weight)
+        loss = multi_exit_loss(logits[:, -1], list(logits[:, :-1].unbind(1)), y, alphas, w)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(trainable(lam), cfg.grad_clip)

@@ -48,11 +48,11 @@ class TrainPlan:
     family: str = DEFAULT_FAMILY
     arch: str = "nano"
     expert: str = "frontier"  # the expert the student imitates (env.gym_env.EXPERTS)
-    betas: tuple[float, ...] = (1.0, 0.5, 0.25, 0.0)  # DAgger mixture per round
-    episodes_per_round: int = 400
-    steps: tuple[int, ...] = (1500, 800, 800, 800)  # SGD steps after each round's data
-    stage2_steps: int = 1000
-    val_episodes: int = 150
+    betas: tuple[float, ...] = (1.0, 0.5, 0.0)  # DAgger mixture per round
+    episodes_per_round: int = 160
+    steps: tuple[int, ...] = (700, 400, 400)  # SGD steps after each round's data
+    stage2_steps: int = 300
+    val_episodes: int = 40
     calib_samples: int = 128
     num_envs: int = 32
     sizes: dict[str, tuple[int, int]] | None = None  # benchmark size overrides (tests)
