@@ -5,15 +5,26 @@ error never leaves a half file and the old file stays intact until the new one i
 The temp file is created like ``tempfile.mkstemp`` but with mode 0o666, so the kernel applies
 the umask: mkstemp's 0o600 would make every output private, and computing the mode ourselves
 needs ``os.umask()``, which is process-wide and racy under threads.
+
+Replacing is right for regular files only. A symlink is followed (the file it points to is
+replaced, the link stays), and a target that is not a regular file - a device such as
+/dev/null or /dev/full, a FIFO, a socket - is written through, in place: replacing it would
+turn /dev/null into a regular file (as root) and hide a full disk behind a rename. An OSError
+while writing names the target (``filename``), whatever temp file it happened on.
 """
 
 from __future__ import annotations
 
 import os
 import secrets
+import shutil
+import stat
+import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+
+TEMP_SUFFIX = ".tmp"
 
 
 def _create_temp(folder: Path, prefix: str, suffix: str) -> Path:
@@ -27,21 +38,73 @@ def _create_temp(folder: Path, prefix: str, suffix: str) -> Path:
             continue
 
 
+def resolve_target(path: str | Path) -> tuple[Path, bool]:
+    """(where the bytes go, whether they are written through rather than swapped in): symlinks
+    are followed; an existing target that is neither a regular file nor a folder is written
+    through."""
+    real = Path(os.path.realpath(path))
+    try:
+        mode = real.stat().st_mode
+    except FileNotFoundError:
+        return real, False
+    return real, not (stat.S_ISREG(mode) or stat.S_ISDIR(mode))
+
+
+@contextmanager
+def _naming(target: Path, temps: str) -> Iterator[None]:
+    """Re-raise an OSError that names no file, or a temp file (a path starting with ``temps``),
+    as one about ``target``."""
+    try:
+        yield
+    except OSError as err:
+        named = err.filename is not None and not str(err.filename).startswith(temps)
+        if err.errno is None or named:
+            raise
+        raise OSError(err.errno, err.strerror, str(target)) from None  # keeps the subclass
+
+
+def _write_through(src: Path, target: Path) -> None:
+    with open(src, "rb") as data, open(target, "wb") as out:
+        shutil.copyfileobj(data, out)
+
+
 @contextmanager
 def atomic_path(
-    path: str | Path, suffix: str = ".tmp", prefix: str | None = None
+    path: str | Path, suffix: str = TEMP_SUFFIX, prefix: str | None = None
 ) -> Iterator[Path]:
-    """A temp path beside ``path`` to write to; on success it replaces ``path`` in one step,
-    on failure it is removed. ``suffix`` keeps the real extension where a writer infers the
-    format from it (numpy ``.npz``, imageio ``.gif``); ``prefix`` defaults to ``.<name>.``."""
-    path = Path(path)
-    tmp = _create_temp(path.parent, f".{path.name}." if prefix is None else prefix, suffix)
-    try:
-        yield tmp
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    """A temp path to write to; on success its bytes land in ``path`` (replacing a regular file
+    in one step, or written through to a device, FIFO or socket), on failure it is removed.
+    ``suffix`` keeps the real extension where a writer infers the format from it (numpy
+    ``.npz``, imageio ``.gif``); ``prefix`` defaults to ``.<name>.``."""
+    target, through = resolve_target(path)
+    if through:
+        with tempfile.TemporaryDirectory() as folder, _naming(target, folder):
+            tmp = Path(folder) / f"out{suffix}"
+            yield tmp
+            _write_through(tmp, target)
+        return
+    start = temp_prefix(target.name, prefix)
+    with _naming(target, str(target.parent / start)):
+        tmp = _create_temp(target.parent, start, suffix)
+        try:
+            yield tmp
+            os.replace(tmp, target)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
+
+
+def temp_prefix(name: str, prefix: str | None = None) -> str:
+    """The prefix of ``atomic_path``'s temp files for a target called ``name``."""
+    return f".{name}." if prefix is None else prefix
+
+
+def remove_stale_temps(folder: Path, names) -> None:
+    """Delete temp files a killed writer left in ``folder`` for the targets ``names`` (the
+    default prefix and suffix: ``.<name>.<12 hex>.tmp``)."""
+    for name in names:
+        for stale in folder.glob(f"{temp_prefix(name)}{'[0-9a-f]' * 12}{TEMP_SUFFIX}"):
+            stale.unlink(missing_ok=True)
 
 
 def atomic_write(path: str | Path, data: str | bytes, **temp_name) -> Path:

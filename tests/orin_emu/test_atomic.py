@@ -1,3 +1,4 @@
+import errno
 import os
 import stat
 
@@ -70,3 +71,50 @@ def test_toolkit_writers_leave_readable_files(tmp_path, umask_022):
     ]
     assert [mode(p) for p in outs] == [0o644] * 3
     assert cache.get("ab" * 8) == {"v": 1}
+
+
+def test_symlink_is_followed_not_replaced(tmp_path):
+    real = atomic_write(tmp_path / "real.json", "old")
+    link = tmp_path / "link.json"
+    link.symlink_to(real)
+    atomic_write(link, "new")
+    assert link.is_symlink() and real.read_text() == "new"
+
+
+def test_fifo_is_written_through(tmp_path):
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+    reader = os.open(fifo, os.O_RDONLY | os.O_NONBLOCK)  # a reader, so opening for write works
+    try:
+        atomic_write(fifo, b"through the pipe")
+        assert os.read(reader, 100) == b"through the pipe"
+    finally:
+        os.close(reader)
+    assert stat.S_ISFIFO(fifo.stat().st_mode)
+
+
+def test_devices_are_written_through_and_a_full_disk_is_reported(char_device):
+    null, full = char_device("null", 3), char_device("full", 7)
+    assert atomic_write(null, b"discarded") == null and stat.S_ISCHR(null.stat().st_mode)
+    with pytest.raises(OSError) as err:
+        atomic_write(full, b"x" * 10_000)
+    assert err.value.errno == errno.ENOSPC and err.value.filename == str(full)
+    assert stat.S_ISCHR(full.stat().st_mode)
+
+
+def test_write_errors_name_the_target_not_the_temp_file(tmp_path):
+    target = tmp_path / "no" / "such" / "f"
+    with pytest.raises(FileNotFoundError) as err:
+        atomic_write(target, "x")
+    assert err.value.filename == str(target)
+
+
+def test_stale_temps_of_a_killed_writer_are_removed(tmp_path):
+    from orin_emu.atomic import remove_stale_temps
+
+    stale = tmp_path / ".decoder.onnx.0123456789ab.tmp"
+    stale.write_bytes(b"half")
+    other = tmp_path / ".decoder.onnx.notmine.tmp"
+    other.write_bytes(b"someone else's")
+    remove_stale_temps(tmp_path, ["decoder.onnx"])
+    assert not stale.exists() and other.exists()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import stat
 
 import onnx
 import pytest
@@ -227,3 +228,11 @@ def test_bad_model_inputs(env, capsys, tmp_path):
         code, out, err = run(capsys, *base, *extra)
         assert code == 2, (extra, err)
         assert len(err.strip().splitlines()) == 1 and where in err, (extra, err)
+
+
+def test_trace_out_to_a_full_disk_is_one_line_and_the_device_stays(env, capsys, char_device):
+    full = char_device("full", 7)
+    code, out, err = run(capsys, *nav(env, "--trace-out", full))
+    assert code == 2 and out == "" and len(err.strip().splitlines()) == 1
+    assert "No space left on device" in err and str(full) in err
+    assert stat.S_ISCHR(full.stat().st_mode)
