@@ -4,7 +4,9 @@ One subcommand per module, found through a registry.
 
 Each command module in ``edgenav.commands`` exposes ``register(subparsers)``, which adds its
 parser and sets ``func``. Bad input (``EdgeNavError`` / ``EmuError``, or an argparse error) is
-one line on stderr and exit status 2; ``--debug`` shows the traceback instead.
+one line on stderr and exit status 2; ``--debug`` shows the traceback instead. A warning about
+damage that was repaired (``EmuWarning`` / ``EdgeNavWarning``: a cache entry rebuilt) is one
+line too.
 """
 
 from __future__ import annotations
@@ -12,9 +14,10 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+import warnings
 
-from edgenav.errors import EdgeNavError
-from orin_emu.errors import EmuError
+from edgenav.errors import EdgeNavError, EdgeNavWarning
+from orin_emu.errors import EmuError, EmuWarning
 
 # Subcommand name -> module in edgenav.commands. Modules are imported lazily so that
 # `edgenav env ...` does not pay for importing torch and onnx.
@@ -46,17 +49,29 @@ def build_parser(argv: list[str]) -> argparse.ArgumentParser:
     return parser
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    if issubclass(category, EmuWarning | EdgeNavWarning):
+        print(f"edgenav: warning: {message}", file=sys.stderr)
+    else:
+        _SHOW_WARNING(message, category, filename, lineno, file, line)
+
+
+_SHOW_WARNING = warnings.showwarning
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     debug = "--debug" in argv
-    try:
-        args = build_parser(argv).parse_args(argv)
-        return int(args.func(args) or 0)
-    except (EdgeNavError, EmuError) as err:
-        if debug:
-            raise
-        print(f"edgenav: error: {err}", file=sys.stderr)
-        return 2
+    with warnings.catch_warnings():
+        warnings.showwarning = _show_warning
+        try:
+            args = build_parser(argv).parse_args(argv)
+            return int(args.func(args) or 0)
+        except (EdgeNavError, EmuError) as err:
+            if debug:
+                raise
+            print(f"edgenav: error: {err}", file=sys.stderr)
+            return 2
 
 
 if __name__ == "__main__":

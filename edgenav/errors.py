@@ -1,4 +1,6 @@
-"""The one error type ``edgenav`` raises for bad input (one line: what and where)."""
+"""The one error type ``edgenav`` raises for bad input (one line: what and where), and its one
+warning, for damage it repairs by itself (a cached export it rebuilds; raised through
+``orin_emu.errors.warn(message, EdgeNavWarning)``)."""
 
 
 class EdgeNavError(ValueError):
@@ -6,3 +8,7 @@ class EdgeNavError(ValueError):
 
     def __init__(self, message: str):
         super().__init__(" ".join(str(message).split()))
+
+
+class EdgeNavWarning(UserWarning):
+    """Something was damaged and has been rebuilt (nothing is computed from it)."""

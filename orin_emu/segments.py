@@ -16,7 +16,7 @@ from pathlib import Path
 
 import onnx
 
-from orin_emu.cache import DiskCache, file_sha256, kernels_to_json, make_key
+from orin_emu.cache import DiskCache, count, file_sha256, kernels_to_json, make_key
 from orin_emu.errors import EmuError
 from orin_emu.formats import WeightFormat, get_format
 from orin_emu.ir import Kernel, OpNode
@@ -119,8 +119,8 @@ class SegmentedModel:
             fmt = self._format(precision, seg, runtime)
             weights = fmt.name if fmt is not None else None
             key = make_key(kind="weights", graph=self._graph_sha(seg), weight_precision=weights)
-            value = self.cache.get(key)
-            if not isinstance(value, int):
+            value = self.cache.get(key, count)
+            if value is None:
                 nodes = self.trace(seg.name, **WEIGHT_DIMS)
                 value = stored_weight_bytes(_reprice(nodes, fmt))
                 self.cache.put(key, value)
