@@ -4,7 +4,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
+
 import orin_emu.sim  # noqa: F401  (import numpy/simpy once: pytester's inline runs unload new modules)
+from orin_emu.errors import EmuError
 
 pytest_plugins = ["pytester"]
 
@@ -72,3 +75,46 @@ def test_decode_fits():
     pass
 """)
     pytester.runpytest("-p", "no:cacheprovider").assert_outcomes(passed=1)
+
+
+def test_wrong_typed_options_are_refused_naming_the_key(fake_model):
+    from orin_emu.pytest_plugin import emulate_summary
+
+    model = fake_model(layers=8, exits=(2, 4, 6))
+    cases = {
+        "thermal": "no",  # a non-empty string is true: it was taken as thermal=True
+        "exit_layers": 6,
+        "cpu_load": float("nan"),
+        "steps": 2.5,
+        "runtime": 5,
+        "exit_probs": ["a"],
+    }
+    for key, value in cases.items():
+        with pytest.raises(EmuError, match=rf"^orin_emulate: {key}=.* is not a "):
+            emulate_summary(model, **{key: value})
+    good = emulate_summary(model, steps=5, exit_layers=[2], exit_probs=[0.5], thermal=False)
+    assert good["steps"] == 5
+
+
+def test_bad_budgets_are_refused_naming_the_key(pytester):
+    pytester.makepyfile(
+        HEADER
+        + """
+@pytest.mark.orin_budget(MODEL, p95_ms=float("nan"), **OPTS)
+def test_nan():
+    pass
+
+@pytest.mark.orin_budget(MODEL, p95_ms="fast", **OPTS)
+def test_text():
+    pass
+
+@pytest.mark.orin_budget(MODEL, peak_memory_gb=-1, **OPTS)
+def test_negative():
+    pass
+"""
+    )
+    result = pytester.runpytest("-p", "no:cacheprovider")
+    result.assert_outcomes(failed=3)
+    result.stdout.fnmatch_lines(["*orin_budget: p95_ms=nan must be a finite number >= 0*"])
+    result.stdout.fnmatch_lines(["*orin_budget: p95_ms='fast' must be a finite number >= 0*"])
+    result.stdout.fnmatch_lines(["*orin_budget: peak_memory_gb=-1 must be*"])
