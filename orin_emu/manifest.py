@@ -60,6 +60,9 @@ if TYPE_CHECKING:
     from orin_emu.runtime import Runtime
 
 FORMAT = "orin-emu-segments/1"
+MAX_TOKENS = 131072  # Llama 3.1's context window (128k tokens): per pass, per token kind
+MAX_LAYERS = 1024  # assumption: 8x the deepest published decoder (Llama 3.1 405B: 126 layers)
+MAX_MANIFEST_BYTES = 16 << 20  # assumption: 1024 layers of segments take ~200 kB of JSON
 ROLES = ("vision", "embed", "decoder", "exit_head", "final_head", "lm_head", "single")
 _SEGMENT_KEYS = ("name", "role", "onnx", "layers", "after_layer", "precision",
                  "shares_weights_with", "params")  # fmt: skip
@@ -115,6 +118,9 @@ class Manifest:
         path = path / "manifest.json" if path.is_dir() else path
         if not path.is_file():
             raise EmuError(f"manifest not found: {path}")
+        if path.stat().st_size > MAX_MANIFEST_BYTES:
+            raise EmuError(f"{path}: {path.stat().st_size} bytes, a manifest has at most "
+                           f"{MAX_MANIFEST_BYTES}")  # fmt: skip
         try:
             data = json.loads(path.read_text())
         except (ValueError, UnicodeDecodeError) as exc:
@@ -130,14 +136,16 @@ class Manifest:
         if m.get("format") != FORMAT:
             raise EmuError(f"{where}: format must be {FORMAT!r}, got {m.get('format')!r}")
         layers = m.get("num_layers")
-        if not isinstance(layers, int) or isinstance(layers, bool) or layers < 1:
-            raise EmuError(f"{where}: num_layers must be an integer >= 1, got {layers!r}")
+        if not isinstance(layers, int) or isinstance(layers, bool) or not 1 <= layers <= MAX_LAYERS:
+            raise EmuError(f"{where}: num_layers must be an integer in 1..{MAX_LAYERS}, "
+                           f"got {layers!r}")  # fmt: skip
         exits = _int_list(m.get("exit_layers", []), 1, layers - 1, f"{where}: exit_layers")
         tokens = m.get("tokens", {})
         if not isinstance(tokens, dict) or not all(
-            isinstance(v, int) and v >= 0 for v in tokens.values()
+            isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= MAX_TOKENS
+            for v in tokens.values()
         ):
-            raise EmuError(f"{where}: tokens must map names to integers >= 0")
+            raise EmuError(f"{where}: tokens must map names to integers in 0..{MAX_TOKENS}")
         _check_precision(m.get("precision"), f"{where}: precision")
         segs = m.get("segments")
         if not isinstance(segs, list) or not segs:

@@ -2,6 +2,9 @@
 
 ``RunResult.summary()`` is the JSON object of the CLI contract (``edgenav emulate --json``);
 ``RunResult.table()`` the readable form. Rates that a workload does not define are ``None``.
+The per-step metrics are streamed (``orin_emu.stats``: exact up to ``EXACT_SAMPLES`` steps,
+quantiles within ``SKETCH_ALPHA`` beyond); ``summary(samples=True)`` adds every step's latency,
+which the run must have kept (``emulate(..., samples=True)``, ``--samples``).
 """
 
 from __future__ import annotations
@@ -12,98 +15,82 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from orin_emu.memory import MemoryReport
-
-TIMELINE_POINTS = 200  # clock/temperature timelines are thinned to about this many points
-
-
-def latency_stats_ms(latency_s: np.ndarray) -> dict[str, float]:
-    ms = np.asarray(latency_s, dtype=np.float64) * 1e3
-    p50, p95, p99 = np.percentile(ms, [50, 95, 99])
-    return {
-        "mean": float(ms.mean()),
-        "p50": float(p50),
-        "p95": float(p95),
-        "p99": float(p99),
-        "min": float(ms.min()),
-        "max": float(ms.max()),
-    }
+from orin_emu.stats import Series, StepMetrics, Timeline
 
 
-def _thin(rows: list[tuple[float, float, float]]) -> dict[str, list[float | None]]:
-    stride = max(1, math.ceil(len(rows) / TIMELINE_POINTS))
-    picked = rows[::stride] + ([rows[-1]] if rows and (len(rows) - 1) % stride else [])
-
+def _timeline_json(rows: list[tuple[float, float, float]]) -> dict[str, list[float | None]]:
     def num(x: float) -> float | None:
         return None if math.isnan(x) else round(float(x), 6)
 
     return {
-        "t_s": [num(r[0]) for r in picked],
-        "temp_c": [num(r[1]) for r in picked],
-        "clock_mhz": [num(r[2]) for r in picked],
+        "t_s": [num(r[0]) for r in rows],
+        "temp_c": [num(r[1]) for r in rows],
+        "clock_mhz": [num(r[2]) for r in rows],
     }
 
 
 @dataclass
 class RunResult:
-    """Everything one emulated run produced (arrays are per step)."""
+    """Everything one emulated run produced: streamed per-step metrics, steps per route."""
 
     workload: str
-    latency_s: np.ndarray
-    energy_j: np.ndarray
-    flops: np.ndarray
-    step_routes: np.ndarray
+    metrics: StepMetrics
+    route_counts: np.ndarray  # [routes] steps that took each route
     route_layers: tuple[int, ...]
     exit_layers: tuple[int, ...]
     memory: MemoryReport
-    timeline: list[tuple[float, float, float]]
-    prefill_s: np.ndarray
-    decode_s: np.ndarray
+    timeline: Timeline
     prefill_tokens: int = 0  # per step
     decode_tokens: int = 0  # per step
-    deadline_missed: np.ndarray | None = None
+    deadline: bool = False  # steps had a control period (misses are counted)
     bg_on_fraction: float = 0.0
     thermal_shutdown: bool = False
     inputs: dict = field(default_factory=dict)
 
     @property
+    def latency_s(self) -> np.ndarray:
+        """Every step's latency (s), where the run kept them (see the module docstring)."""
+        return self.metrics.latency.values
+
+    @property
     def exit_ratio(self) -> dict:
         """Fraction of steps that left early, overall and per exit layer."""
-        n = len(self.step_routes)
-        per = {
-            str(layer): float(np.mean(self.step_routes == i))
-            for i, layer in enumerate(self.exit_layers)
-        }
-        early = (
-            float(np.mean(self.step_routes < len(self.exit_layers))) if self.exit_layers else 0.0
-        )
+        n = self.metrics.steps
+        counts = self.route_counts.tolist()
+        per = {str(layer): counts[i] / n for i, layer in enumerate(self.exit_layers)}
+        early = sum(counts[: len(self.exit_layers)]) / n if self.exit_layers else 0.0
         return {"early": early if n else 0.0, "per_exit": per}
 
-    def _rate(self, tokens: int, seconds: np.ndarray) -> float | None:
+    def _rate(self, tokens: int, seconds: Series) -> float | None:
         if self.workload != "llm-decode" or tokens <= 0 or seconds.sum() <= 0:
             return None
-        return float(tokens * len(seconds) / seconds.sum())
+        return float(tokens * seconds.count / seconds.sum())
 
-    def summary(self) -> dict:
-        """The contract's JSON object: metrics first, then the inputs echoed."""
-        total_s = float(self.latency_s.sum())
+    def summary(self, samples: bool = False) -> dict:
+        """The contract's JSON object: metrics first, then the inputs echoed; ``samples`` adds
+        ``latency_samples_ms`` (every step)."""
+        m = self.metrics
+        total_s = m.latency.sum()
+        layers = int(np.dot(self.route_counts, self.route_layers))
         out = {
-            "latency_ms": latency_stats_ms(self.latency_s),
+            "latency_ms": m.latency.summary(scale=1e3),
             "peak_memory_gb": self.memory.total_bytes / 1e9,
-            "achieved_tflops": float(self.flops.sum() / total_s / 1e12) if total_s > 0 else 0.0,
-            "energy_mj_per_step": float(self.energy_j.mean() * 1e3),
-            "decode_tokens_per_s": self._rate(self.decode_tokens, self.decode_s),
-            "prefill_tokens_per_s": self._rate(self.prefill_tokens, self.prefill_s),
+            "achieved_tflops": float(m.flops.sum() / total_s / 1e12) if total_s > 0 else 0.0,
+            "energy_mj_per_step": float(m.energy.mean() * 1e3),
+            "decode_tokens_per_s": self._rate(self.decode_tokens, m.decode),
+            "prefill_tokens_per_s": self._rate(self.prefill_tokens, m.prefill),
             "exit_ratio": self.exit_ratio,
-            "mean_exit_layer": float(np.asarray(self.route_layers)[self.step_routes].mean()),
+            "mean_exit_layer": layers / m.steps,
             "memory": self.memory.to_dict(),
-            "steps": int(len(self.latency_s)),
+            "steps": m.steps,
             "cpu_load_measured": self.bg_on_fraction,
             "thermal_shutdown": self.thermal_shutdown,
-            "timeline": _thin(self.timeline),
-            "latency_samples_ms": [round(float(x) * 1e3, 6) for x in self.latency_s],
+            "timeline": _timeline_json(self.timeline.rows()),
         }
-        if self.deadline_missed is not None:
-            out["deadline_miss_ratio"] = float(np.mean(self.deadline_missed))
+        if samples:
+            out["latency_samples_ms"] = [round(x * 1e3, 6) for x in self.latency_s.tolist()]
+        if self.deadline:
+            out["deadline_miss_ratio"] = m.misses / m.steps
         out["inputs"] = dict(self.inputs)
         return out
 

@@ -19,10 +19,15 @@ Background-load model (assumptions, written down because nothing here is publish
 - Busy background cores stream ``BG_DRAM_GBS_PER_CORE`` from the unified DRAM, which the GPU
   loses (``dram_share``).
 State is sampled when a chunk starts; a chunk is short next to a burst (see the constants).
+
+Memory does not grow with the run: steps are played in blocks of ``BLOCK_STEPS`` whose random
+draws are made per block (``StepDraws``, the same numbers as one draw for the whole run) and
+whose metrics are streamed (``orin_emu.stats``); the timeline is decimated as it is recorded.
 """
 
 from __future__ import annotations
 
+import copy
 import math
 import sys
 from dataclasses import dataclass, field
@@ -41,13 +46,15 @@ from orin_emu.pricing import ChunkPricer, PassKernels
 from orin_emu.profile import PowerMode, Profile
 from orin_emu.report import RunResult
 from orin_emu.runtime import NF4_KERNELS, Runtime, get_runtime
+from orin_emu.stats import StepMetrics, Timeline
 from orin_emu.workload import StepPlan, WorkloadOptions, build_plan
 
 BURST_MS = 100.0  # assumption: bursty co-located work (perception/SLAM) at ~10 Hz granularity
 BG_DRAM_GBS_PER_CORE = 4.0  # assumption: mixed CPU work, ~1/4 of an A78AE core's stream bandwidth
 JITTER_SIGMA = 0.01  # assumption: 1% run-to-run spread of a chunk's time (lognormal)
 CFS_MIN_GRANULARITY_MS = 0.75  # Linux CFS default, scaled by 1 + log2(min(ncpu, 8))
-PROGRESS_EVERY = 4096  # steps between progress-bar updates (kept off the hot path)
+BLOCK_STEPS = 4096  # steps per block of draws and metrics (and per progress-bar update)
+SKIP_BLOCK = 1 << 16  # draws skipped per call when positioning a generator
 
 
 def cfs_slice_s(cores: int) -> float:
@@ -124,26 +131,56 @@ class PowerMeter:
         return joules
 
 
+class StepDraws:
+    """Per step and chunk: the jitter factor, 'descheduled at the sync' and the CFS wait
+    fraction, handed out ``block(n)`` steps at a time. They are the numbers of one
+    (steps, chunks) draw of each - lognormal jitters, then the hits' uniforms, then the waits'
+    - from one stream: each kind is read from a copy of the generator positioned where its
+    whole-run draw starts (a uniform double is one 64-bit PCG64 output, so ``advance``
+    positions the waits; the jitters are skipped by drawing them)."""
+
+    def __init__(self, seed: int, steps: int, chunks: int, sigma: float, p_hit: float):
+        self.chunks, self.sigma, self.p_hit = chunks, sigma, p_hit
+        rng = np.random.default_rng([seed, 2])
+        self._jitter = copy.deepcopy(rng)
+        n = steps * chunks
+        for done in range(0, n if sigma else 0, SKIP_BLOCK):  # lognormal = exp(normal)
+            rng.standard_normal(min(SKIP_BLOCK, n - done))
+        self._hit, self._wait = rng, copy.deepcopy(rng)
+        self._wait.bit_generator.advance(n)
+
+    def block(self, steps: int) -> tuple[list, list, list]:
+        """(jitter, hit, wait) of the next ``steps`` steps, as nested lists [step][chunk]."""
+        shape = (steps, self.chunks)
+        sigma = self.sigma
+        jitter = self._jitter.lognormal(0.0, sigma, size=shape) if sigma else np.ones(shape)
+        hit = self._hit.random(shape) < self.p_hit
+        return jitter.tolist(), hit.tolist(), self._wait.random(shape).tolist()
+
+
 @dataclass
 class Recorder:
-    """What a run produces, filled in by the inference process."""
+    """What a run produces, filled in by the inference process; memory does not grow with
+    the steps (``metrics`` streams, ``timeline`` decimates) unless ``samples`` keeps every
+    step's latency."""
 
-    steps: int
-    latency_s: np.ndarray = field(init=False)
-    energy_j: np.ndarray = field(init=False)
-    flops: np.ndarray = field(init=False)
-    prefill_s: np.ndarray = field(init=False)
-    decode_s: np.ndarray = field(init=False)
-    missed: np.ndarray = field(init=False)
-    timeline: list[tuple[float, float, float]] = field(default_factory=list)  # t, temp, clock
+    samples: bool = False
+    metrics: StepMetrics = field(init=False)
+    timeline: Timeline = field(default_factory=Timeline)  # (t, temp, clock) rows
     trace: list[tuple] = field(default_factory=list)  # (tid, name, start_s, dur_s, args)
     bg_on_s: float = 0.0
     thermal_shutdown: bool = False  # the junction reached shutdown_c (a real module powers off)
 
     def __post_init__(self) -> None:
-        for name in ("latency_s", "energy_j", "flops", "prefill_s", "decode_s"):
-            setattr(self, name, np.zeros(self.steps))
-        self.missed = np.zeros(self.steps, dtype=bool)
+        self.metrics = StepMetrics(self.samples)
+
+    @property
+    def latency_s(self) -> np.ndarray:
+        return self.metrics.latency.values
+
+    @property
+    def energy_j(self) -> np.ndarray:
+        return self.metrics.energy.values
 
 
 @dataclass
@@ -228,7 +265,7 @@ def governor(
 class Simulator:
     """One emulated run of ``plan`` on ``model`` under ``cfg``; call :meth:`run` once."""
 
-    def __init__(self, model: SimModel, plan: StepPlan, cfg: SimConfig):
+    def __init__(self, model: SimModel, plan: StepPlan, cfg: SimConfig, samples: bool = False):
         self.plan, self.cfg = plan, cfg
         self.profile, self.mode, self.runtime = cfg.profile, cfg.mode, cfg.runtime
         kernels = PassKernels(model, plan, cfg.runtime, cfg.precision, cfg.nf4_kernel)
@@ -241,7 +278,8 @@ class Simulator:
         clock = self.cap_mhz if self.thermal is None else min(self.thermal.clock_mhz, self.cap_mhz)
         self.state = MachineState(background=False, clock_mhz=clock)
         self._costs: dict[tuple[int, float, bool], tuple[float, float, float]] = {}
-        self.rec = Recorder(plan.steps)
+        self._phase = [(c.prefill_tokens > 0, c.decode_tokens > 0) for c in plan.chunks]
+        self.rec = Recorder(samples)
 
     def _make_thermal(self) -> ThermalModel:
         return ThermalModel(
@@ -251,16 +289,6 @@ class Simulator:
             cooling=self.cfg.cooling,
             clock_cap=self.cfg.clock_cap,
         )
-
-    def _draws(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Per step and chunk: jitter factor, 'descheduled at sync' and the wait fraction."""
-        rng = np.random.default_rng([self.cfg.seed, 2])
-        shape = (self.plan.steps, len(self.plan.chunks))
-        jitter = (
-            rng.lognormal(0.0, self.cfg.jitter, size=shape) if self.cfg.jitter else np.ones(shape)
-        )
-        hit = rng.random(shape) < 1.0 / (self.host.cores + 1)
-        return jitter, hit, rng.random(shape)
 
     def _cost(self, index: int) -> tuple[float, float, float]:
         """(GPU drain time, dynamic energy, FLOPs) of a chunk in the current state, cached."""
@@ -282,51 +310,55 @@ class Simulator:
         return sync + (wait * self.host.slice_s if (hit and background) else 0.0)
 
     def _inference(self, detailed_steps: int):
-        """The inference thread: steps, each a route of chunks (one event per chunk)."""
-        env, rec, plan, meter = self.env, self.rec, self.plan, self.meter
-        jitter, hit, wait = (a.tolist() for a in self._draws())  # lists index faster
+        """The inference thread: steps in blocks, each step a route of chunks."""
+        plan = self.plan
+        p_hit = 1.0 / (self.host.cores + 1)
+        draws = StepDraws(self.cfg.seed, plan.steps, len(plan.chunks), self.cfg.jitter, p_hit)
         period = self.cfg.period_ms * 1e-3 if self.cfg.period_ms else None
         own_w = self.host.base_power_w(False, self.state.clock_mhz)  # background left out
-        phase = [(c.prefill_tokens > 0, c.decode_tokens > 0) for c in plan.chunks]
-        latency, energy_j, flops_n, prefill, decode = [], [], [], [], []
-        cost, sync_s, timeout = self._cost, self._sync_s, env.timeout
-        for step, route in enumerate(plan.step_routes.tolist()):
-            if period is not None and env.now < step * period:
+        for first in range(0, plan.steps, BLOCK_STEPS):
+            routes = plan.step_routes[first : first + BLOCK_STEPS].tolist()  # lists index faster
+            self._bar.update(len(routes))
+            jitter, hit, wait = draws.block(len(routes))
+            rows, misses = [], 0
+            for i, route in enumerate(routes):
+                step = first + i
+                if period is not None and self.env.now < step * period:
+                    self.meter.set(0.0)
+                    yield self.env.timeout(step * period - self.env.now)
+                start = self.env.now
+                draw = (jitter[i], hit[i], wait[i])
+                energy, flops, pre, dec = yield from self._step(step, route, draw, detailed_steps)
+                latency = self.env.now - start
+                rows.append((latency, energy + own_w * latency, flops, pre, dec))
+                misses += period is not None and self.env.now > (step + 1) * period
+            self.rec.metrics.add(*zip(*rows, strict=True), misses=misses)
+
+    def _step(self, step: int, route: int, draw: tuple[list, list, list], detailed_steps: int):
+        """One step's chunks (one event each, or kernel by kernel in the first
+        ``detailed_steps``): (energy, FLOPs, prefill s, decode s)."""
+        env, meter, timeout = self.env, self.meter, self.env.timeout
+        jitter, hit, wait = draw
+        energy = flops = pre = dec = 0.0
+        for index in self.plan.routes[route]:
+            t0, j = env.now, jitter[index]
+            sync = self._sync_s(hit[index], wait[index])  # state at chunk start
+            if step < detailed_steps:
+                joules, work = yield from self._chunk_detailed(index, j, step)
+                self.rec.trace.append(("cpu", "sync (device-to-host)", env.now, sync, {}))
                 meter.set(0.0)
-                yield timeout(step * period - env.now)
-            if not step % PROGRESS_EVERY:
-                self._bar.update(min(PROGRESS_EVERY, plan.steps - step))
-            start = env.now
-            energy = flops = pre = dec = 0.0
-            for index in plan.routes[route]:
-                t0, j = env.now, jitter[step][index]
-                sync = sync_s(hit[step][index], wait[step][index])  # state at chunk start
-                if step < detailed_steps:
-                    joules, work = yield from self._chunk_detailed(index, j, step)
-                    rec.trace.append(("cpu", "sync (device-to-host)", env.now, sync, {}))
-                    meter.set(0.0)
-                    yield timeout(sync)
-                else:  # one event: the pipeline's drain time, then the sync
-                    drain, joules, work = cost(index)
-                    busy = drain * j + sync
-                    meter.set(joules / busy if busy > 0 else 0.0)
-                    yield timeout(busy)
-                energy += joules
-                flops += work
-                is_prefill, is_decode = phase[index]
-                if is_prefill:
-                    pre += env.now - t0
-                if is_decode:
-                    dec += env.now - t0
-            latency.append(env.now - start)
-            energy_j.append(energy + own_w * latency[-1])
-            flops_n.append(flops)
-            prefill.append(pre)
-            decode.append(dec)
-            if period is not None:
-                rec.missed[step] = env.now > (step + 1) * period
-        rec.latency_s[:], rec.energy_j[:], rec.flops[:] = latency, energy_j, flops_n
-        rec.prefill_s[:], rec.decode_s[:] = prefill, decode
+                yield timeout(sync)
+            else:  # one event: the pipeline's drain time, then the sync
+                drain, joules, work = self._cost(index)
+                busy = drain * j + sync
+                meter.set(joules / busy if busy > 0 else 0.0)
+                yield timeout(busy)
+            energy += joules
+            flops += work
+            is_prefill, is_decode = self._phase[index]
+            pre += env.now - t0 if is_prefill else 0.0
+            dec += env.now - t0 if is_decode else 0.0
+        return energy, flops, pre, dec
 
     def _chunk_detailed(self, index: int, jitter: float, step: int):
         """The same chunk kernel by kernel: the CPU enqueues units, a GPU process drains them."""
@@ -400,27 +432,25 @@ def emulate(
     *,
     trace_out: str | None = None,
     inputs: dict | None = None,
+    samples: bool = False,
 ) -> RunResult:
-    """Run ``plan`` on ``model`` under ``cfg`` and collect the report (and a trace of step 0)."""
-    sim = Simulator(model, plan, cfg)
+    """Run ``plan`` on ``model`` under ``cfg`` and collect the report (and a trace of step 0);
+    ``samples`` keeps every step's latency (8 bytes a step) for ``summary(samples=True)``."""
+    sim = Simulator(model, plan, cfg, samples)
     rec = sim.run(detailed_steps=1 if trace_out else 0)
     chunks = plan.chunks
     route0 = plan.routes[-1]
     result = RunResult(
         workload=plan.workload,
-        latency_s=rec.latency_s,
-        energy_j=rec.energy_j,
-        flops=rec.flops,
-        step_routes=plan.step_routes,
+        metrics=rec.metrics,
+        route_counts=np.bincount(plan.step_routes, minlength=len(plan.routes)),
         route_layers=plan.route_layers,
         exit_layers=plan.exit_layers,
         memory=plan_memory(model, plan, cfg.runtime, cfg.precision, cfg.nf4_kernel, cfg.profile),
         timeline=rec.timeline,
-        prefill_s=rec.prefill_s,
-        decode_s=rec.decode_s,
         prefill_tokens=sum(chunks[i].prefill_tokens for i in route0),
         decode_tokens=sum(chunks[i].decode_tokens for i in route0),
-        deadline_missed=rec.missed if cfg.period_ms else None,
+        deadline=bool(cfg.period_ms),
         bg_on_fraction=rec.bg_on_s / sim.env.now if sim.env.now > 0 else 0.0,
         thermal_shutdown=rec.thermal_shutdown,
         inputs=dict(inputs or {}),
@@ -443,7 +473,8 @@ def run_workload(
     *,
     trace_out: str | None = None,
     inputs: dict | None = None,
+    samples: bool = False,
 ) -> RunResult:
     """Plan the named workload (with the runtime's per-token host cost) and emulate it."""
     plan = build_plan(workload, model, opts, token_us=cfg.runtime.token_us)
-    return emulate(model, plan, cfg, trace_out=trace_out, inputs=inputs)
+    return emulate(model, plan, cfg, trace_out=trace_out, inputs=inputs, samples=samples)

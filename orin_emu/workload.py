@@ -20,11 +20,13 @@ from pathlib import Path
 import numpy as np
 
 from orin_emu.errors import EmuError
-from orin_emu.manifest import SimModel
+from orin_emu.manifest import MAX_TOKENS, SimModel
 from orin_emu.registry import Registry
 
 FRAME_PREPROCESS_US = 1000.0  # assumption, see module docstring
 DEFAULT_PROMPT_TOKENS = 24  # a short navigation instruction (OpenVLA's prompt template + task)
+MAX_STEPS = 10_000_000  # assumption: ~12 emulated days of 10 Hz control; bounds run time
+MAX_NEW_TOKENS = 65536  # half the longest context (MAX_TOKENS): room for the prompt
 
 
 @dataclass(frozen=True)
@@ -118,12 +120,17 @@ def _tokens(model: SimModel, key: str, default: int) -> int:
 
 
 def read_depth_trace(path: str | Path, num_layers: int) -> np.ndarray:
-    """Exit layer per step, one integer per line (blank lines and # comments ignored)."""
+    """Exit layer per step, one integer per line (blank lines and # comments ignored; at most
+    ``MAX_STEPS`` steps, read line by line)."""
     path = Path(path)
     try:
-        lines = path.read_text().splitlines()
+        with open(path, encoding="utf-8") as f:
+            return _depth_values(f, path, num_layers)
     except (OSError, UnicodeDecodeError) as err:
         raise EmuError(f"cannot read depth trace {path}: {err}") from None
+
+
+def _depth_values(lines, path: Path, num_layers: int) -> np.ndarray:
     values = []
     for lineno, raw in enumerate(lines, 1):
         text = raw.split("#", 1)[0].strip()
@@ -137,6 +144,8 @@ def read_depth_trace(path: str | Path, num_layers: int) -> np.ndarray:
             ) from None
         if not 1 <= layer <= num_layers:
             raise EmuError(f"{path}:{lineno}: exit layer {layer} outside 1..{num_layers}")
+        if len(values) == MAX_STEPS:
+            raise EmuError(f"{path}:{lineno}: a depth trace has at most {MAX_STEPS} steps")
         values.append(layer)
     if not values:
         raise EmuError(f"{path}: depth trace has no steps")
@@ -324,11 +333,11 @@ def check_options(opts: WorkloadOptions, num_layers: int | None = None) -> None:
     """Range checks (the depth bound only once ``num_layers`` is known): one-line errors."""
     if not isinstance(opts.seed, int) or not 0 <= opts.seed < 2**63:
         raise EmuError(f"--seed {opts.seed}: must be an integer in 0..2**63-1")
-    if not 1 <= opts.steps <= 10_000_000:
-        raise EmuError(f"--steps {opts.steps}: must be in 1..10000000")
+    if not 1 <= opts.steps <= MAX_STEPS:
+        raise EmuError(f"--steps {opts.steps}: must be in 1..{MAX_STEPS}")
     for flag, value, hi in (
-        ("--prompt-tokens", opts.prompt_tokens, 131072),
-        ("--new-tokens", opts.new_tokens, 65536),
+        ("--prompt-tokens", opts.prompt_tokens, MAX_TOKENS),
+        ("--new-tokens", opts.new_tokens, MAX_NEW_TOKENS),
     ):
         if value is not None and not 1 <= value <= hi:
             raise EmuError(f"{flag} {value}: must be in 1..{hi}")

@@ -5,6 +5,8 @@ and compares what it prints, byte for byte, with ``tests/golden/<case>``: the ``
 ``edgenav emulate``, a Perfetto trace, ``edgenav calibrate --json`` (the fitted constants) and
 the oracle's ObjectNav metrics from ``edgenav env bench``. Paths in the inputs echo are relative
 (each case runs in its own folder), and wall-clock figures are dropped from the bench output.
+The emulator cases ask for ``--samples``: the golden files hold every step's latency, which
+``--json`` prints only on request.
 
 After a change that is meant to move numbers, rewrite them with
 ``GOLDEN_UPDATE=1 python -m pytest tests/test_golden.py`` and say why in the commit.
@@ -87,7 +89,8 @@ def mlp_onnx(path: Path) -> None:
 
 def test_nav_step_nf4_agx(capsys, here):
     argv = ["emulate", "--arch", "openvla-7b", "--precision", "nf4", *AGX, "--workload",
-            "nav-step", *NAV_EXITS, "--cpu-load", "0.7", "--steps", "50", "--json"]  # fmt: skip
+            "nav-step", *NAV_EXITS, "--cpu-load", "0.7", "--steps", "50", "--json",
+            "--samples"]  # fmt: skip
     check("emulate-nav-nf4-agx.json", cli(capsys, *argv))
 
 
@@ -95,7 +98,7 @@ def test_nav_step_fp16_nx_hot_with_trace(capsys, here):
     argv = ["emulate", "--arch", "openvla-7b", "--precision", "fp16", "--profile",
             "jetson-orin-nx-16gb", "--power-mode", "25W", "--workload", "nav-step",
             "--ambient-c", "45", "--cooling", "passive", "--period-ms", "200",
-            "--trace-out", "step.json", "--steps", "50", "--json"]  # fmt: skip
+            "--trace-out", "step.json", "--steps", "50", "--json", "--samples"]  # fmt: skip
     check("emulate-nav-fp16-nx.json", cli(capsys, *argv))
     check("emulate-nav-fp16-nx.trace.json", (here / "step.json").read_text())
 
@@ -103,7 +106,7 @@ def test_nav_step_fp16_nx_hot_with_trace(capsys, here):
 def test_llm_decode_mlc(capsys, here):
     argv = ["emulate", "--arch", "llama-3.2-1b", "--precision", "w4a16", "--runtime", "mlc",
             *AGX, "--workload", "llm-decode", "--prompt-tokens", "16", "--new-tokens", "128",
-            "--steps", "3", "--json"]  # fmt: skip
+            "--steps", "3", "--json", "--samples"]  # fmt: skip
     check("emulate-llm-decode-mlc.json", cli(capsys, *argv))
 
 
@@ -112,7 +115,7 @@ def test_onnx_single_pass(capsys, here, runtime):
     mlp_onnx(here / "model.onnx")
     argv = ["emulate", "--onnx", "model.onnx", "--precision", "w8a8", "--profile",
             "jetson-orin-nano-8gb", "--workload", "single-pass", "--runtime", runtime,
-            "--steps", "20", "--json"]  # fmt: skip
+            "--steps", "20", "--json", "--samples"]  # fmt: skip
     check(f"emulate-onnx-w8a8-{runtime}.json", cli(capsys, *argv))
 
 
@@ -120,7 +123,8 @@ def test_exported_nano_variant(capsys, here):
     cli(capsys, "export", "--variant", "edgenav-qe", "--scale", "nano", "--out", "nano-qe")
     for kernel in ("bnb", "fused"):
         argv = ["emulate", "--onnx", "nano-qe/manifest.json", *AGX, "--workload", "nav-step",
-                *NAV_EXITS, "--nf4-kernel", kernel, "--steps", "50", "--json"]  # fmt: skip
+                *NAV_EXITS, "--nf4-kernel", kernel, "--steps", "50", "--json",
+                "--samples"]  # fmt: skip
         check(f"emulate-nano-qe-{kernel}.json", cli(capsys, *argv))
 
 

@@ -137,13 +137,17 @@ def run(args: argparse.Namespace) -> RunResult:
     check_options(opts)  # before the (slow, cached) export
     model = load_model(args)
     echo = inputs_echo(args, model, mode.name)
-    return run_workload(model, args.workload, opts, cfg, trace_out=args.trace_out, inputs=echo)
+    return run_workload(
+        model, args.workload, opts, cfg, trace_out=args.trace_out, inputs=echo, samples=args.samples
+    )
 
 
 def _main(args: argparse.Namespace) -> int:
+    if args.samples and not args.json:
+        raise EdgeNavError("--samples adds per-step latencies to --json; give --json too")
     result = run(args)
     if args.json:
-        print(json.dumps(result.summary()))
+        print(json.dumps(result.summary(samples=args.samples)))
     else:
         print(result.table())
         if args.trace_out:
@@ -190,6 +194,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--nf4-kernel", choices=NF4_KERNELS, default="bnb")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument(
+        "--samples",
+        action="store_true",
+        help="with --json: add latency_samples_ms, every step's latency (8 bytes a step)",
+    )
     p.add_argument("--trace-out", default=None, help="write a Chrome/Perfetto trace of step 0")
 
 

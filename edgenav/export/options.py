@@ -18,6 +18,7 @@ from typing import Any
 from edgenav.arch.config import ArchConfig, LlamaConfig, VLAConfig, to_dict
 from edgenav.errors import EdgeNavError
 from orin_emu.formats import FORMATS  # the stored weight formats orin_emu prices
+from orin_emu.manifest import MAX_TOKENS  # the longest pass a manifest may declare
 
 DEFAULT_PROMPT = {"vla": 24, "llm": 128}  # example prompt lengths (the emulator rebinds seq)
 KEY_FILE = ".export-key"
@@ -79,8 +80,8 @@ def export_tokens(cfg: ArchConfig, tokens: dict | None) -> dict[str, int]:
     out = {"vision": cfg.vision_tokens} if kind == "vla" else {}
     out["prompt"] = DEFAULT_PROMPT[kind]
     for name, n in (tokens or {}).items():
-        if not isinstance(n, int) or isinstance(n, bool) or not 1 <= n <= 1_000_000:
-            raise EdgeNavError(f"tokens[{name!r}]={n!r} must be an integer in 1..1000000")
+        if not isinstance(n, int) or isinstance(n, bool) or not 1 <= n <= MAX_TOKENS:
+            raise EdgeNavError(f"tokens[{name!r}]={n!r} must be an integer in 1..{MAX_TOKENS}")
         if name == "vision" and n != out.get("vision"):
             raise EdgeNavError(f"tokens['vision']={n}: this arch makes {out.get('vision', 0)}")
         out[name] = n

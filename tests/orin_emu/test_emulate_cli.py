@@ -236,3 +236,13 @@ def test_trace_out_to_a_full_disk_is_one_line_and_the_device_stays(env, capsys, 
     assert code == 2 and out == "" and len(err.strip().splitlines()) == 1
     assert "No space left on device" in err and str(full) in err
     assert stat.S_ISCHR(full.stat().st_mode)
+
+
+def test_json_has_per_step_samples_only_on_request(env, capsys):
+    code, out, _ = run(capsys, *nav(env, "--json"))
+    assert code == 0 and "latency_samples_ms" not in json.loads(out)
+    code, out, _ = run(capsys, *nav(env, "--json", "--samples"))
+    samples = json.loads(out)["latency_samples_ms"]
+    assert code == 0 and len(samples) == 40 and min(samples) > 0
+    code, out, err = run(capsys, *nav(env, "--samples"))
+    assert code == 2 and "--samples" in err and len(err.strip().splitlines()) == 1

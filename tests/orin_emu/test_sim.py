@@ -225,10 +225,10 @@ def test_control_period_idles_and_counts_misses(model, profile):
     slow = Simulator(model, plan, SimConfig(period_ms=free.max() * 2e3, **quiet))
     rec = slow.run()
     np.testing.assert_allclose(rec.latency_s, free, rtol=1e-12)  # idle gaps do not add latency
-    assert not rec.missed.any()
+    assert rec.metrics.misses == 0
     assert slow.env.now == pytest.approx(49 * free.max() * 2 + rec.latency_s[-1], rel=1e-9)
     tight = Simulator(model, plan, SimConfig(period_ms=free.mean() * 0.5e3, **quiet)).run()
-    assert tight.missed.mean() > 0.9
+    assert tight.metrics.misses > 0.9 * plan.steps
 
 
 def test_energy_follows_depth(model, profile):
