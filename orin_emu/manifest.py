@@ -24,7 +24,8 @@ manifest.json (format ``FORMAT``, "orin-emu-segments/1")::
          "params": 0},
         {"name": "final", "role": "final_head", "onnx": "final_head.onnx", "params": 0},
         {"name": "lm_head", "role": "lm_head", "onnx": "lm_head.onnx", "params": 0}
-      ]
+      ],
+      "graphs": {"vision.onnx": "<sha256 hex>", ...}   # every graph file named above
     }
 
 Roles: vision (image -> projected patch tokens), embed (token ids -> hidden), decoder (one
@@ -37,9 +38,15 @@ count of one instance of the segment (the exporter's count, for cross-checks). A
 carry its own ``precision`` (e.g. FP16 vision and heads beside an NF4 decoder); the emulator
 prices it in that format unless the user asks for another.
 
+A folder is complete only when its last write lands: an exporter writes the graphs first and
+manifest.json once, last, with the SHA-256 of every graph (``graphs``). ``Manifest.read``
+refuses a manifest without them and a graph whose bytes no longer match (a half-finished,
+killed or damaged export), so no number is ever computed from one.
+
 Here the contract is code: ``Manifest`` / ``SegmentSpec`` are parsed and validated once
 (``Manifest.read``; every error is one line naming the file and the key), exporters write
-through ``Manifest.to_json``, and ``SimModel`` is what the simulator needs of a model
+through ``Manifest.write`` (or ``write_manifest`` for a JSON object of their own, which adds
+the hashes), and ``SimModel`` is what the simulator needs of a model
 (``orin_emu.segments.SegmentedModel`` implements it from the graphs; tests use a fake).
 Keys beyond the format (an exporter's own notes) are kept in ``extra`` and written back.
 """
@@ -47,10 +54,13 @@ Keys beyond the format (an exporter's own notes) are kept in ``extra`` and writt
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
+from orin_emu.atomic import atomic_write
+from orin_emu.cache import file_sha256
 from orin_emu.errors import EmuError
 from orin_emu.formats import FORMATS
 
@@ -67,7 +77,9 @@ ROLES = ("vision", "embed", "decoder", "exit_head", "final_head", "lm_head", "si
 _SEGMENT_KEYS = ("name", "role", "onnx", "layers", "after_layer", "precision",
                  "shares_weights_with", "params")  # fmt: skip
 _MANIFEST_KEYS = ("format", "model", "variant", "precision", "num_layers", "exit_layers",
-                  "tokens", "segments")  # fmt: skip
+                  "tokens", "segments", "graphs")  # fmt: skip
+MANIFEST = "manifest.json"
+_SHA256 = re.compile(r"[0-9a-f]{64}")
 
 
 @dataclass(frozen=True)
@@ -110,12 +122,14 @@ class Manifest:
     exit_layers: tuple[int, ...] = ()
     tokens: dict[str, int] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
+    graphs: dict[str, str] = field(default_factory=dict)  # graph file -> SHA-256 (hex)
 
     @classmethod
     def read(cls, path: str | Path) -> tuple[Manifest, Path]:
-        """(manifest, folder holding its graphs) from a manifest.json or its folder."""
+        """(manifest, folder holding its graphs) from a manifest.json or its folder; the graphs
+        must still hash as the manifest says."""
         path = Path(path)
-        path = path / "manifest.json" if path.is_dir() else path
+        path = path / MANIFEST if path.is_dir() else path
         if not path.is_file():
             raise EmuError(f"manifest not found: {path}")
         if path.stat().st_size > MAX_MANIFEST_BYTES:
@@ -126,7 +140,14 @@ class Manifest:
         except (ValueError, UnicodeDecodeError) as exc:
             raise EmuError(f"{path}: not valid JSON ({exc})") from None
         root = path.resolve().parent
-        return cls.parse(data, root, str(path)), root
+        manifest = cls.parse(data, root, str(path))
+        for name, digest in manifest.graphs.items():
+            if file_sha256(root / name) != digest:
+                raise EmuError(
+                    f"{path}: graphs[{name!r}]: {root / name} is not the graph this manifest "
+                    "was written with (changed or damaged since): export it again"
+                )
+        return manifest, root
 
     @classmethod
     def parse(cls, m: Any, root: Path, where: str) -> Manifest:
@@ -156,6 +177,7 @@ class Manifest:
             if any(s.name == spec.name for s in specs):
                 raise EmuError(f"{where}: segments[{i}]: duplicate segment name {spec.name!r}")
             specs.append(spec)
+        graphs = _graph_hashes(m.get("graphs"), {s.onnx for s in specs}, where)
         return cls(
             model=str(m.get("model", "?")),
             num_layers=layers,
@@ -165,6 +187,7 @@ class Manifest:
             exit_layers=exits,
             tokens=dict(tokens),
             extra={k: v for k, v in m.items() if k not in _MANIFEST_KEYS},
+            graphs=graphs,
         )
 
     def to_json(self) -> dict[str, Any]:
@@ -180,6 +203,10 @@ class Manifest:
             "segments": [s.to_json() for s in self.segments],
             **self.extra,
         }
+
+    def write(self, folder: str | Path) -> Path:
+        """Write ``folder/manifest.json`` with the hashes of the graphs now in ``folder``."""
+        return write_manifest(folder, self.to_json())
 
     def by_role(self, role: str) -> list[SegmentSpec]:
         return [s for s in self.segments if s.role == role]
@@ -218,6 +245,33 @@ class SimModel(Protocol):
     ) -> dict[str, int]:
         """Stored weight bytes of one instance of each segment, as ``runtime`` stores them."""
         ...
+
+
+def write_manifest(folder: str | Path, data: dict[str, Any]) -> Path:
+    """Write ``data`` (a manifest object) as ``folder/manifest.json`` in one atomic write, with
+    ``graphs``: the SHA-256 of every graph file its segments name that is in ``folder``. This
+    is an export's last write: the folder is complete once it lands."""
+    folder = Path(folder)
+    files = sorted({s.get("onnx") for s in data.get("segments", []) if isinstance(s, dict)}
+                   - {None})  # fmt: skip
+    graphs = {f: file_sha256(folder / f) for f in files if (folder / f).is_file()}
+    text = json.dumps({**data, "graphs": graphs}, indent=2) + "\n"
+    return atomic_write(folder / MANIFEST, text)
+
+
+def _graph_hashes(value: Any, files: set[str], where: str) -> dict[str, str]:
+    """The manifest's ``graphs``: a SHA-256 for exactly the graph files its segments name."""
+    if value is None:
+        raise EmuError(
+            f"{where}: no 'graphs' (the hashes an exporter writes last, with the manifest): "
+            "an unfinished, killed or pre-hash export; export it again"
+        )
+    if not isinstance(value, dict) or set(value) != files:
+        raise EmuError(f"{where}: graphs must give a SHA-256 for each of {sorted(files)}")
+    bad = [k for k, v in value.items() if not (isinstance(v, str) and _SHA256.fullmatch(v))]
+    if bad:
+        raise EmuError(f"{where}: graphs[{bad[0]!r}] is not a SHA-256 hex digest")
+    return dict(value)
 
 
 def _check_precision(value: Any, where: str) -> None:

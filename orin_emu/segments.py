@@ -35,7 +35,7 @@ class SegmentedModel:
         self.manifest, self.root = manifest, root
         self.cache = cache if cache is not None else DiskCache()
         self._files = [s.onnx for s in manifest.segments]
-        self._sha: dict[str, str] = {}
+        self._sha: dict[str, str] = dict(manifest.graphs)  # checked by Manifest.read
         self._dim_names: dict[str, set[str]] = {}
         self._traces: dict[tuple, list[OpNode]] = {}
         self._kernels: dict[tuple, list[Kernel]] = {}

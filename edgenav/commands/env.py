@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from edgenav.errors import EdgeNavError
-from edgenav.paths import cache_root
+from edgenav.paths import cache_dir
 
 AGENTS = ("oracle", "random")
 DEFAULT_SCENES = {"test": 3, "val": 2, "train": 8}  # per family (episodes.generate_dataset)
@@ -91,7 +91,7 @@ def default_data(seed: int, split: str) -> Path:
     """The cached default dataset for ``seed`` (generated on first use, only ``split``)."""
     from edgenav.env.episodes import generate_dataset
 
-    out = cache_root() / "objectnav" / f"default-seed{seed}"
+    out = cache_dir("objectnav") / f"default-seed{seed}"
     if not (out / f"{split}.json.gz").is_file():
         generate_dataset(
             out,

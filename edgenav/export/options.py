@@ -2,11 +2,14 @@
 
 The key hashes the config, the options, the torch version and the exporter's source, so a
 cached export can be found (``cached_manifest``) before torch is imported: ``edgenav emulate
---arch`` with a warm cache never pays for it.
+--arch`` with a warm cache never pays for it. A folder counts as an export only through
+``orin_emu.manifest.Manifest.read`` (its manifest, written last, and the hashes of its graphs):
+one a kill, a full disk or a stray edit damaged is exported again, with a one-line warning.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 from collections.abc import Callable
@@ -16,9 +19,10 @@ from pathlib import Path
 from typing import Any
 
 from edgenav.arch.config import ArchConfig, LlamaConfig, VLAConfig, to_dict
-from edgenav.errors import EdgeNavError
+from edgenav.errors import EdgeNavError, EdgeNavWarning
+from orin_emu.errors import EmuError, warn
 from orin_emu.formats import FORMATS  # the stored weight formats orin_emu prices
-from orin_emu.manifest import MAX_TOKENS  # the longest pass a manifest may declare
+from orin_emu.manifest import MANIFEST, MAX_TOKENS, Manifest
 
 DEFAULT_PROMPT = {"vla": 24, "llm": 128}  # example prompt lengths (the emulator rebinds seq)
 KEY_FILE = ".export-key"
@@ -32,8 +36,9 @@ class ExportOptions:
 
     ``dtype`` (a torch dtype) defaults to float16 when weightless (what a Jetson runs) and
     float32 otherwise (onnxruntime's CPU kernels). ``precision`` is the stored weight format the
-    manifest declares. Hooks (``model``, ``extra_segments``, ``post_process``) cannot be hashed:
-    an export with any of them is cached only under an explicit ``cache_key``.
+    manifest declares. Hooks (``model``, ``extra_segments``, ``post_process``,
+    ``finish_manifest``) cannot be hashed: an export with any of them is cached only under an
+    explicit ``cache_key``.
     """
 
     precision: str = "fp16"
@@ -46,6 +51,7 @@ class ExportOptions:
     lm_head: bool = True
     extra_segments: Callable | None = None  # ExportContext -> list[Segment]
     post_process: Callable | None = None  # (onnx.ModelProto, Segment) -> onnx.ModelProto
+    finish_manifest: Callable | None = None  # Manifest -> Manifest, before its one write
     cache_key: str | None = None
     seed: int = 0
 
@@ -57,7 +63,8 @@ class ExportOptions:
 
     @property
     def hooked(self) -> bool:
-        return any(h is not None for h in (self.model, self.extra_segments, self.post_process))
+        hooks = (self.model, self.extra_segments, self.post_process, self.finish_manifest)
+        return any(h is not None for h in hooks)
 
     def check(self, cfg: ArchConfig) -> None:
         """One-line errors for a precision orin_emu cannot price or exits outside the depth."""
@@ -102,19 +109,26 @@ def export_key(cfg: ArchConfig, opts: ExportOptions) -> str | None:
     return hashlib.sha256(blob.encode()).hexdigest()
 
 
-def is_cached(out: Path, key: str | None) -> bool:
-    """``out`` holds a complete export under ``key`` (its manifest, key file and graphs)."""
-    if key is None:
+def is_cached(out: Path, key: str | None, what: str = "export") -> bool:
+    """``out`` holds a complete export under ``key``: a manifest that ``Manifest.read`` takes
+    (graphs all there, hashes matching) and the key file. A damaged one loses its manifest
+    (nothing reads it as an export again), warns naming ``what`` and the folder, and counts as
+    absent: the caller exports it again."""
+    if key is None or not (out / MANIFEST).exists():
         return False
     try:
-        manifest = json.loads((out / "manifest.json").read_text())
+        Manifest.read(out)
         held = (out / KEY_FILE).read_text().strip()
-    except (FileNotFoundError, json.JSONDecodeError):
+    except (EmuError, OSError, UnicodeDecodeError) as err:
+        with contextlib.suppress(OSError):
+            (out / MANIFEST).unlink()
+        warn(f"{what} {out} is damaged ({err}); exporting it again", EdgeNavWarning)
         return False
-    files = {s["onnx"] for s in manifest.get("segments", [])}
-    return held == key and all((out / f).is_file() for f in files)
+    return held == key
 
 
-def cached_manifest(cfg: ArchConfig, out: Path, opts: ExportOptions) -> Path | None:
+def cached_manifest(
+    cfg: ArchConfig, out: Path, opts: ExportOptions, what: str = "export"
+) -> Path | None:
     """The manifest of an up-to-date export of ``cfg`` in ``out``, if there is one."""
-    return out / "manifest.json" if is_cached(out, export_key(cfg, opts)) else None
+    return out / MANIFEST if is_cached(out, export_key(cfg, opts), what) else None

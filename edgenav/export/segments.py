@@ -20,15 +20,21 @@ Extension points (used by edgenav.model for exit/action heads and by edgenav.qua
   it is saved, e.g. to replace MatMuls by MatMulBnb4 / MatMulNBits.
 * ``model=``: export this (trained, quantized ...) model instead of a freshly built one.
 
+* ``finish_manifest(manifest) -> manifest``: adds to the manifest (per-segment precision, an
+  exporter's own notes) before it is written.
+
 Re-export is skipped when ``out_dir`` already holds the export of the same config, options and
 exporter code (a content hash kept next to the manifest); with hooks or a given model, pass
 ``cache_key`` to opt into that cache (callables and weights cannot be hashed reliably).
+
+Writes are ordered so that a kill anywhere leaves a folder that is refused, never one that
+prices wrong: the old manifest and key go first, then the graphs, the key, and the manifest
+(with the graphs' hashes) once, last. A re-run removes the temp files a killed run left.
 """
 
 from __future__ import annotations
 
 import contextlib
-import json
 import logging
 import tempfile
 import warnings
@@ -53,8 +59,8 @@ from edgenav.export.options import (
     is_cached,
     text_config,
 )
-from orin_emu.atomic import atomic_write
-from orin_emu.manifest import Manifest, SegmentSpec
+from orin_emu.atomic import atomic_write, remove_stale_temps
+from orin_emu.manifest import MANIFEST, Manifest, SegmentSpec
 from orin_emu.onnx_trace import ACTIVATION_INPUTS_KEY, SEGMENT_KEY
 
 EXAMPLE_PAST = 4  # traced cache length; not 0/1, which torch.export would specialise on
@@ -373,7 +379,7 @@ def export_segments(
     out.mkdir(parents=True, exist_ok=True)
     key = export_key(cfg, opts)
     if is_cached(out, key):
-        return out / "manifest.json"
+        return out / MANIFEST
     dtype = opts.dtype or (torch.float16 if opts.weightless else torch.float32)
     model = opts.model
     if model is None:
@@ -387,7 +393,8 @@ def export_segments(
 
     # From here the folder is being rewritten: without key and manifest it never looks complete.
     (out / KEY_FILE).unlink(missing_ok=True)
-    (out / "manifest.json").unlink(missing_ok=True)
+    (out / MANIFEST).unlink(missing_ok=True)
+    remove_stale_temps(out, [KEY_FILE, MANIFEST, *{seg.file for seg in segments}])
     _export_all(segments, out, opts.weightless, opts.post_process)
     manifest = Manifest(
         model=cfg.name,
@@ -398,10 +405,11 @@ def export_segments(
         exit_layers=tuple(sorted(opts.exit_layers)),
         tokens=tokens,
     )
-    atomic_write(out / "manifest.json", (json.dumps(manifest.to_json(), indent=2) + "\n").encode())
+    if opts.finish_manifest is not None:
+        manifest = opts.finish_manifest(manifest)
     if key is not None:
         atomic_write(out / KEY_FILE, key.encode())
-    return out / "manifest.json"
+    return manifest.write(out)  # the last write: from here the folder is an export
 
 
 def _specs(segments: list[Segment]) -> tuple[SegmentSpec, ...]:

@@ -15,7 +15,7 @@ from pathlib import Path
 from edgenav.arch.config import load_arch, to_dict
 from edgenav.errors import EdgeNavError
 from edgenav.export.options import ExportOptions, cached_manifest
-from edgenav.paths import cache_root
+from edgenav.paths import cache_dir, safe_name
 
 
 def _action_heads(exit_layers: tuple[int, ...]):
@@ -60,7 +60,8 @@ def _check_exits(exit_layers: Sequence[int], cfg) -> tuple[int, ...]:
 
 def export_arch(arch: str, exit_layers: Sequence[int] = ()) -> Path:
     """Weightless segment export of ``arch`` with action heads after ``exit_layers``; returns
-    its manifest path (cached by content under ``$EDGENAV_CACHE/segments``)."""
+    its manifest path (cached by content under ``$EDGENAV_CACHE/segments``, in a folder named
+    by the config's ``name`` made safe and the content hash; a damaged one is rebuilt)."""
     cfg = load_arch(arch)
     exits = _check_exits(exit_layers, cfg)
     key = json.dumps(
@@ -69,9 +70,9 @@ def export_arch(arch: str, exit_layers: Sequence[int] = ()) -> Path:
         default=str,
     )
     digest = hashlib.sha256(key.encode()).hexdigest()[:16]
-    out = cache_root() / "segments" / f"{cfg.name}-{digest}"
+    out = cache_dir("segments") / f"{safe_name(cfg.name)}-{digest}"
     opts = ExportOptions(weightless=True, exit_layers=exits, cache_key=digest)
-    cached = cached_manifest(cfg, out, opts)
+    cached = cached_manifest(cfg, out, opts, what="cached export ($EDGENAV_CACHE)")
     if cached is not None:
         return cached
     from edgenav.export.segments import export_segments  # torch: only when exporting

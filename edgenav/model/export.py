@@ -23,7 +23,6 @@ Nano graphs compute in float32 (onnxruntime's CPU kernels) on FP16-rounded float
 
 from __future__ import annotations
 
-import json
 from dataclasses import replace
 from pathlib import Path
 
@@ -44,7 +43,6 @@ from edgenav.model.variants import (
 )
 from edgenav.quant import add_lora, dequantized_copy, merge_lora, quantized_weights
 from edgenav.quant.onnx_ops import quantize_onnx_linears
-from orin_emu.atomic import atomic_write
 from orin_emu.manifest import Manifest, SegmentSpec
 
 SCALES = ("nano", "openvla-7b")
@@ -176,14 +174,19 @@ def export_variant(
         lm_head=False,
         extra_segments=_head_segments(flat),
         post_process=_decoder_rewrite(spec.weights, qweights),
+        finish_manifest=_lam_manifest(lam, spec, merge),
     )
-    _finish_manifest(manifest_path, lam, spec, merge)
     return manifest_path
 
 
-def _finish_manifest(path: Path, lam: NavLAM, spec, merge: bool) -> None:
-    """Add per-segment precision, run order and variant details (through orin_emu's Manifest)."""
-    manifest, _ = Manifest.read(path)
+def _lam_manifest(lam: NavLAM, spec, merge: bool):
+    """finish_manifest hook: per-segment precision, run order and the variant's details, in
+    the manifest's one write (a second write was a window where a kill left a folder that
+    priced FP16 heads as NF4)."""
+    return lambda manifest: _with_lam_details(manifest, lam, spec, merge)
+
+
+def _with_lam_details(manifest: Manifest, lam: NavLAM, spec, merge: bool) -> Manifest:
     default = {"decoder": spec.precision}
     segments = tuple(
         s if s.precision else replace(s, precision=default.get(s.role, "fp16"))
@@ -204,8 +207,7 @@ def _finish_manifest(path: Path, lam: NavLAM, spec, merge: bool) -> None:
         "total_params": sum(s.params * s.copies for s in segments),
     }
     extra = {**manifest.extra, "order": _run_order(segments), "lam": lam_info}
-    manifest = replace(manifest, segments=segments, extra=extra)
-    atomic_write(path, (json.dumps(manifest.to_json(), indent=2) + "\n").encode())
+    return replace(manifest, segments=segments, extra=extra)
 
 
 def _run_order(segments: tuple[SegmentSpec, ...]) -> list[str]:

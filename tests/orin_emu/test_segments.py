@@ -14,6 +14,7 @@ from orin_emu import segments as segments_mod
 from orin_emu.cache import DiskCache, default_dir
 from orin_emu.errors import EmuError
 from orin_emu.formats import get_format
+from orin_emu.manifest import write_manifest
 from orin_emu.runtime import get_runtime
 from orin_emu.segments import SegmentedModel
 
@@ -62,7 +63,7 @@ def export_dir(tmp_path_factory):
             {"name": "lm_head", "role": "lm_head", "onnx": "lm_head.onnx", "params": 0},
         ],
     }
-    (root / "manifest.json").write_text(json.dumps(manifest))
+    write_manifest(root, manifest)
     return root
 
 
@@ -184,7 +185,7 @@ def bad_manifest(export_dir, tmp_path, **change):
     folder.mkdir(exist_ok=True)
     for f in export_dir.glob("*.onnx"):
         (folder / f.name).write_bytes(f.read_bytes())
-    (folder / "manifest.json").write_text(json.dumps(manifest))
+    write_manifest(folder, {k: v for k, v in manifest.items() if k != "graphs"})
     return folder
 
 
@@ -223,3 +224,35 @@ def test_bad_calls(export_dir, tmp_path):
     (tmp_path / "m.json").write_text("{not json")
     with pytest.raises(EmuError, match="not valid JSON"):
         SegmentedModel.load(tmp_path / "m.json")
+
+
+def test_a_folder_is_an_export_only_with_its_graph_hashes(export_dir, tmp_path, capsys):
+    """A manifest without hashes is what a kill between an exporter's writes left (graphs
+    plus a manifest missing its last additions): refused, as is a graph changed since."""
+    folder = bad_manifest(export_dir, tmp_path)
+    data = json.loads((folder / "manifest.json").read_text())
+    del data["graphs"]
+    (folder / "manifest.json").write_text(json.dumps(data))
+    with pytest.raises(EmuError, match="no 'graphs'.*export it again"):
+        SegmentedModel.load(folder)
+    from edgenav.cli import main
+
+    argv = ["emulate", "--onnx", str(folder), "--profile", "jetson-agx-orin-64gb",
+            "--workload", "single-pass", "--steps", "2"]  # fmt: skip
+    assert main(argv) == 2
+    assert capsys.readouterr().err.count("\n") == 1
+    folder = bad_manifest(export_dir, tmp_path)
+    onnx.save(matmul_model(k=D, n=101, seq_param="seq"), folder / "lm_head.onnx")  # valid, other
+    with pytest.raises(EmuError, match=r"graphs\['lm_head.onnx'\].*not the graph"):
+        SegmentedModel.load(folder)
+
+
+def test_shipped_decode_graphs_carry_their_hashes():
+    import orin_emu
+
+    for folder in (Path(orin_emu.__file__).parent / "data" / "decode_graphs").iterdir():
+        assert set(SegmentedModel.load(folder).manifest.graphs) == {
+            "decoder.onnx",
+            "embed.onnx",
+            "lm_head.onnx",
+        }

@@ -138,7 +138,7 @@ def test_timeline_stays_bounded_over_long_emulated_time(fake_model):
     assert len(rows) <= 201 and rows[-1][0] == sim.env.now  # TIMELINE_POINTS + the last row
 
 
-def write_manifest(tmp_path, **changes):
+def manifest_with(tmp_path, **changes):
     from orin_emu.manifest import FORMAT
 
     (tmp_path / "g.onnx").write_bytes(b"")
@@ -166,4 +166,4 @@ def test_manifest_sizes_are_bounded(tmp_path, changes, where):
     from orin_emu.manifest import Manifest
 
     with pytest.raises(EmuError, match=where):
-        Manifest.read(write_manifest(tmp_path, **changes))
+        Manifest.read(manifest_with(tmp_path, **changes))

@@ -1,0 +1,183 @@
+"""`edgenav export` and the export cache under damage: the manifest is the one last write (so a
+kill anywhere leaves a folder that is refused or complete, and a re-run gives the same bytes),
+a damaged $EDGENAV_CACHE export is rebuilt with a warning, and a config's name stays a name."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import random
+import signal
+import time
+from pathlib import Path
+
+import pytest
+
+from edgenav.arch.config import load_arch
+from edgenav.cli import main
+from orin_emu.errors import EmuError
+from orin_emu.manifest import Manifest
+
+PROFILE = ["--profile", "jetson-agx-orin-64gb"]
+
+
+def tiny_lam():
+    """The nano LAM cut to two decoder layers and one exit (seeded: the same weights each time)."""
+    from edgenav.model.lam import build_lam
+
+    cfg = load_arch("nano")
+    text = dataclasses.replace(cfg.text, num_hidden_layers=2)
+    return build_lam(dataclasses.replace(cfg, text=text), exit_layers=(1,))
+
+
+def export_tiny(out: Path) -> Path:
+    from edgenav.model.export import export_variant
+
+    return export_variant("fp16", "nano", out, lam=tiny_lam())
+
+
+def folder_bytes(folder: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir())}
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """A clean export, the order of its writes (every atomic write ends in os.replace) and how
+    long it took."""
+    out = tmp_path_factory.mktemp("reference") / "tiny"
+    landed, replace = [], os.replace
+    mp = pytest.MonkeyPatch()
+    mp.setattr(os, "replace", lambda src, dst: (replace(src, dst), landed.append(Path(dst).name)))
+    start = time.monotonic()
+    try:
+        export_tiny(out)
+    finally:
+        mp.undo()
+    return {"out": out, "writes": landed, "seconds": time.monotonic() - start}
+
+
+def test_the_manifest_is_written_once_and_last_with_everything_in_it(reference):
+    writes = reference["writes"]
+    assert writes.count("manifest.json") == 1 and writes[-1] == "manifest.json", writes
+    manifest, _ = Manifest.read(reference["out"])
+    assert all(s.precision for s in manifest.segments) and "lam" in manifest.extra
+    assert set(manifest.graphs) == {p.name for p in reference["out"].glob("*.onnx")}
+
+
+def killed_export(out: Path, after_writes: int | None = None, delay: float = 0.0) -> None:
+    """Fork a child that exports into ``out`` and dies by SIGKILL: right after its
+    ``after_writes``-th write lands, or else after ``delay`` seconds (a random moment)."""
+    pid = os.fork()
+    if pid == 0:  # the child: never returns into pytest
+        try:
+            replace, landed = os.replace, []
+
+            def dying_replace(src, dst):
+                replace(src, dst)
+                landed.append(dst)
+                if len(landed) == after_writes:
+                    os.kill(os.getpid(), signal.SIGKILL)
+
+            os.replace = dying_replace
+            export_tiny(out)
+        finally:
+            os._exit(0)
+    if after_writes is None:
+        time.sleep(delay)
+        os.kill(pid, signal.SIGKILL)
+    os.waitpid(pid, 0)
+
+
+def test_kill_anywhere_then_rerun_gives_the_same_bytes(reference, tmp_path):
+    """Killed after the first write, at a random moment, and with all but the last write
+    landed (the old exporter's manifest-then-rewrite window): each time the folder is refused
+    or complete, and a re-run over what the kills left gives the clean export's bytes."""
+    out, writes = tmp_path / "tiny", len(reference["writes"])
+    delay = random.uniform(0.1, 0.9) * reference["seconds"]
+    for after in (1, None, writes - 1):
+        killed_export(out, after, delay)  # each re-runs over what the last kill left
+        try:
+            manifest, _ = Manifest.read(out)
+        except EmuError as err:  # refused: what a kill leaves before the last write
+            assert "manifest not found" in str(err), (after, delay, err)
+        else:  # or it had finished, with everything in the manifest
+            assert after is None and "lam" in manifest.extra, (after, delay, manifest.extra)
+    export_tiny(out)
+    assert folder_bytes(out) == folder_bytes(reference["out"]), delay
+
+
+TINY_VLA = {
+    "model_type": "openvla",
+    "name": "../../outside",  # a name is not a path: the export folder stays in the cache
+    "vision_configs": [
+        {
+            "hidden_size": 32,
+            "num_hidden_layers": 1,
+            "num_attention_heads": 2,
+            "intermediate_size": 64,
+            "image_size": 32,
+            "patch_size": 8,
+        }
+    ],  # fmt: skip
+    "projector_config": {"type": "gelu-mlp", "input_dim": 32, "output_dim": 64},
+    "text_config": {
+        "hidden_size": 64,
+        "intermediate_size": 128,
+        "num_hidden_layers": 2,
+        "num_attention_heads": 4,
+        "vocab_size": 128,
+    },  # fmt: skip
+}
+
+
+@pytest.fixture
+def tiny_arch(tmp_path, monkeypatch):
+    cache = tmp_path / "deep" / "er" / "cache"
+    monkeypatch.setenv("EDGENAV_CACHE", str(cache))
+    monkeypatch.setenv("ORIN_EMU_CACHE", str(tmp_path / "orin"))
+    config = tmp_path / "tiny.json"
+    config.write_text(json.dumps(TINY_VLA))
+    argv = ["emulate", "--arch", str(config), *PROFILE, "--workload", "nav-step",
+            "--exit-layers", "1", "--exit-probs", "0.5", "--steps", "5", "--json"]  # fmt: skip
+    return {"argv": argv, "cache": cache, "tmp": tmp_path}
+
+
+def test_a_config_name_cannot_put_the_export_outside_the_cache(tiny_arch, capsys):
+    assert main(tiny_arch["argv"]) == 0
+    (folder,) = (tiny_arch["cache"] / "segments").iterdir()
+    assert folder.name.startswith("_.._outside-") and (folder / "manifest.json").is_file()
+    assert not any(p.name.startswith("outside") for p in tiny_arch["tmp"].rglob("*"))
+
+
+DAMAGE = {
+    "truncated-graph": ("decoder.onnx", lambda b: b[: len(b) // 2]),
+    "garbage-manifest": ("manifest.json", lambda b: b"\xff\x00 not json"),
+    "garbage-key": (".export-key", lambda b: b"\xff\xfe\x00"),
+}
+
+
+def test_a_damaged_cached_export_is_rebuilt_with_one_warning(tiny_arch, capsys):
+    assert main(tiny_arch["argv"]) == 0
+    fresh = capsys.readouterr().out
+    (folder,) = (tiny_arch["cache"] / "segments").iterdir()
+    for name, (file, damage) in DAMAGE.items():
+        target = folder / file
+        target.write_bytes(damage(target.read_bytes()))
+        assert main(tiny_arch["argv"]) == 0, name
+        out, err = capsys.readouterr()
+        assert out == fresh, name
+        assert err.count("\n") == 1 and "cached export ($EDGENAV_CACHE)" in err, (name, err)
+        assert str(folder) in err and "exporting it again" in err, (name, err)
+        assert main(tiny_arch["argv"]) == 0 and capsys.readouterr().err == "", name  # repaired
+
+
+@pytest.mark.parametrize("cache", ["a-file", "/proc/edgenav-cache"])
+def test_a_cache_that_is_a_file_or_unwritable_is_one_line(tiny_arch, monkeypatch, capsys, cache):
+    if cache == "a-file":
+        cache = tiny_arch["tmp"] / "a-file"
+        cache.write_text("not a folder")
+    monkeypatch.setenv("EDGENAV_CACHE", str(cache))
+    assert main(tiny_arch["argv"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"$EDGENAV_CACHE={cache}" in err, err
