@@ -107,37 +107,14 @@ def test_kill_anywhere_then_rerun_gives_the_same_bytes(reference, tmp_path):
     assert folder_bytes(out) == folder_bytes(reference["out"]), delay
 
 
-TINY_VLA = {
-    "model_type": "openvla",
-    "name": "../../outside",  # a name is not a path: the export folder stays in the cache
-    "vision_configs": [
-        {
-            "hidden_size": 32,
-            "num_hidden_layers": 1,
-            "num_attention_heads": 2,
-            "intermediate_size": 64,
-            "image_size": 32,
-            "patch_size": 8,
-        }
-    ],  # fmt: skip
-    "projector_config": {"type": "gelu-mlp", "input_dim": 32, "output_dim": 64},
-    "text_config": {
-        "hidden_size": 64,
-        "intermediate_size": 128,
-        "num_hidden_layers": 2,
-        "num_attention_heads": 4,
-        "vocab_size": 128,
-    },  # fmt: skip
-}
-
-
 @pytest.fixture
-def tiny_arch(tmp_path, monkeypatch):
+def tiny_arch(tmp_path, monkeypatch, tiny_vla):
     cache = tmp_path / "deep" / "er" / "cache"
     monkeypatch.setenv("EDGENAV_CACHE", str(cache))
     monkeypatch.setenv("ORIN_EMU_CACHE", str(tmp_path / "orin"))
     config = tmp_path / "tiny.json"
-    config.write_text(json.dumps(TINY_VLA))
+    # a name is not a path: the export folder must stay in the cache
+    config.write_text(json.dumps({**tiny_vla, "name": "../../outside"}))
     argv = ["emulate", "--arch", str(config), *PROFILE, "--workload", "nav-step",
             "--exit-layers", "1", "--exit-probs", "0.5", "--steps", "5", "--json"]  # fmt: skip
     return {"argv": argv, "cache": cache, "tmp": tmp_path}

@@ -11,43 +11,6 @@ from onnx import TensorProto, helper
 
 from edgenav.cli import main
 
-TINY_VLA = {
-    "model_type": "openvla",
-    "name": "tiny-vla",
-    "vision_configs": [
-        {
-            "name": "tiny-vit",
-            "hidden_size": 32,
-            "num_hidden_layers": 1,
-            "num_attention_heads": 2,
-            "intermediate_size": 64,
-            "image_size": 32,
-            "patch_size": 8,
-            "num_channels": 3,
-            "layer_norm_eps": 1e-6,
-            "hidden_act": "gelu",
-            "class_token": False,
-            "feature_layer": -1,
-            "qkv_bias": True,
-        }
-    ],
-    "projector_config": {"type": "gelu-mlp", "input_dim": 32, "output_dim": 64},
-    "text_config": {
-        "model_type": "llama",
-        "hidden_size": 64,
-        "intermediate_size": 128,
-        "num_hidden_layers": 4,
-        "num_attention_heads": 4,
-        "num_key_value_heads": 2,
-        "vocab_size": 128,
-        "max_position_embeddings": 256,
-        "rms_norm_eps": 1e-5,
-        "rope_theta": 10000.0,
-        "tie_word_embeddings": False,
-        "hidden_act": "silu",
-    },
-    "n_action_bins": 4,
-}
 CONTRACT = {
     "latency_ms",
     "peak_memory_gb",
@@ -62,7 +25,7 @@ PROFILE = ["--profile", "jetson-agx-orin-64gb"]
 
 
 @pytest.fixture(scope="module")
-def env(tmp_path_factory):
+def env(tmp_path_factory, tiny_vla):
     """Private caches and the tiny configs, shared by the module (one export each)."""
     root = tmp_path_factory.mktemp("cli")
     mp = pytest.MonkeyPatch()
@@ -70,10 +33,10 @@ def env(tmp_path_factory):
     mp.setenv("ORIN_EMU_CACHE", str(root / "orin_emu"))
     vla = root / "tiny-vla" / "config.json"
     vla.parent.mkdir()
-    vla.write_text(json.dumps(TINY_VLA))
+    vla.write_text(json.dumps(tiny_vla))
     llm = root / "tiny-llm" / "config.json"
     llm.parent.mkdir()
-    llm.write_text(json.dumps({"name": "tiny-llm", **TINY_VLA["text_config"]}))
+    llm.write_text(json.dumps({"name": "tiny-llm", **tiny_vla["text_config"]}))
     yield {"root": root, "vla": str(vla), "llm": str(llm)}
     mp.undo()
 
