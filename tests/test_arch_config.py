@@ -142,8 +142,15 @@ def write(tmp_path, **changes):
         ({"hidden_size": DROP}, ["hidden_size", "missing"]),
         ({"hidden_size": "4096"}, ["hidden_size", "wrong type"]),
         ({"num_hidden_layers": True}, ["num_hidden_layers", "wrong type"]),
-        ({"num_hidden_layers": -2}, ["num_hidden_layers", "positive"]),
-        ({"rms_norm_eps": 0.0}, ["rms_norm_eps", "positive"]),
+        ({"num_hidden_layers": -2}, ["num_hidden_layers", "outside"]),
+        ({"rms_norm_eps": 0.0}, ["rms_norm_eps", "outside"]),
+        ({"num_hidden_layers": 10**6}, ["num_hidden_layers=1000000", "outside 1..1024"]),
+        ({"num_attention_heads": 0}, ["num_attention_heads=0", "outside"]),  # was 1/0
+        ({"hidden_size": 0}, ["hidden_size=0", "outside"]),
+        ({"rms_norm_eps": float("nan")}, ["rms_norm_eps=nan", "outside"]),
+        ({"vocab_size": 10**9}, ["vocab_size", "outside"]),
+        ({"rope_theta": 0.5}, ["rope_theta", "outside"]),
+        ({"max_position_embeddings": 10**9}, ["max_position_embeddings", "outside"]),
         ({"num_key_value_heads": 5}, ["num_key_value_heads", "multiple"]),
         ({"hidden_act": "relu"}, ["hidden_act", "silu"]),
         ({"rope_scaling": {"rope_type": "yarn", "factor": 4.0}}, ["rope_type", "yarn"]),
@@ -170,8 +177,29 @@ def test_bad_vla_config_names_the_nested_key(tmp_path):
     raw = json.loads(CONFIG_DIR.joinpath("openvla-7b.json").read_text())
     raw["projector_config"]["input_dim"] = 2048
     path.write_text(json.dumps(raw))
-    with pytest.raises(EdgeNavError, match="input_dim=2048 != 2176"):
+    with pytest.raises(EdgeNavError, match="input_dim=2048 != encoder width 2176"):
         load_arch(path)
+
+
+def test_a_model_no_orin_could_hold_is_refused_before_anything_is_built(tmp_path, capsys):
+    """Llama 3.1 405B: 203 GB even at 4 bits, beyond the 64 GB of the largest module."""
+    from edgenav.cli import main
+
+    path = write(tmp_path, hidden_size=16384, intermediate_size=53248, num_hidden_layers=126,
+                 num_attention_heads=128, num_key_value_heads=8, vocab_size=128256)  # fmt: skip
+    with pytest.raises(EdgeNavError, match="even at 4 bits.*largest Orin module's 64 GB"):
+        load_arch(path)
+    vla = json.loads(CONFIG_DIR.joinpath("openvla-7b.json").read_text())
+    vla["vision_configs"][0] |= {"image_size": 4096, "patch_size": 8}  # 262,144 patches
+    (tmp_path / "vla.json").write_text(json.dumps(vla))
+    with pytest.raises(EdgeNavError, match="262144 patches, more than the 131072 tokens"):
+        load_arch(tmp_path / "vla.json")
+    deep = write(tmp_path, num_hidden_layers=10**6)
+    argv = ["emulate", "--arch", str(deep), "--profile", "jetson-agx-orin-64gb",
+            "--workload", "nav-step"]  # fmt: skip
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "num_hidden_layers=1000000" in err
 
 
 def test_unreadable_inputs(tmp_path):

@@ -4,18 +4,24 @@ Built-in architectures are the JSON files in ``edgenav/configs`` (name = file st
 ``config.json`` (e.g. one saved by transformers for ``LlamaForCausalLM``) loads the same way.
 Keys we do not model are refused unless they are known not to change the computation (token ids,
 dtype, init ranges, ...), so a config that silently means something else never loads.
+
+Every numeric field is range-checked when the config is built (``RANGES``: the largest published
+models' values with headroom), and a model whose weights could not fit the largest Orin module
+even at 4 bits is refused, all before anything is built or exported: a 10^6-layer config used
+to build for minutes and die in a SystemError, zero heads in a ZeroDivisionError.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import math
 from dataclasses import dataclass
+from functools import cache
 from pathlib import Path
 from typing import Any
 
 from edgenav.errors import EdgeNavError
+from orin_emu.manifest import MAX_LAYERS, MAX_TOKENS
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 
@@ -33,6 +39,43 @@ ROPE_TYPES = ("default", "linear", "llama3")
 VIT_ACTS = ("gelu", "gelu_pytorch_tanh")
 PROJECTOR_TYPES = ("linear", "gelu-mlp", "fused-gelu-mlp")
 POOL_MODES = ("mean", "concat")
+MIN_BYTES_PER_PARAM = 0.5  # 4-bit codes: the smallest stored format orin_emu prices (NF4, W4A16)
+EPS = (1e-12, 0.1)  # norm epsilons: HF uses 1e-6..1e-5; below 1e-12 is no epsilon
+# field -> (lowest, highest) per config class; the sources are the largest published models
+RANGES: dict[str, dict[str, tuple[float, float]]] = {
+    "RopeScaling": {
+        "factor": (1e-6, 1024.0),  # Llama 3.1: 8
+        "low_freq_factor": (1e-6, 1024.0),  # Llama 3.1: 1
+        "high_freq_factor": (1e-6, 1024.0),  # Llama 3.1: 4
+        "original_max_position_embeddings": (1, 1 << 24),
+    },
+    "LlamaConfig": {
+        "hidden_size": (1, 65536),  # Llama 3.1 405B: 16384
+        "intermediate_size": (1, 262144),  # Llama 3.1 405B: 53248
+        "num_hidden_layers": (1, MAX_LAYERS),  # orin_emu's bound (Llama 3.1 405B: 126)
+        "num_attention_heads": (1, 1024),  # Llama 3.1 405B: 128
+        "num_key_value_heads": (1, 1024),
+        "head_dim": (2, 1024),  # Llama: 128, Gemma 2: 256
+        "vocab_size": (1, 1 << 20),  # Gemma: 256,000
+        "max_position_embeddings": (1, 1 << 24),  # Llama 4 Scout: 10M tokens
+        "rms_norm_eps": EPS,
+        "rope_theta": (1.0, 1e9),  # Llama 3: 5e5, Qwen2.5-1M: 1e7
+    },
+    "ViTConfig": {
+        "hidden_size": (1, 16384),  # ViT-22B: 6144
+        "num_hidden_layers": (1, MAX_LAYERS),  # ViT-22B: 48
+        "num_attention_heads": (1, 1024),  # ViT-22B: 48
+        "intermediate_size": (1, 65536),  # ViT-22B: 24576
+        "image_size": (1, 4096),  # pixels: SigLIP 384, high-resolution encoders 1024-2048
+        "patch_size": (1, 4096),
+        "num_channels": (1, 64),  # RGB 3, RGB-D 4, multispectral ~13
+        "layer_norm_eps": EPS,
+        "register_tokens": (0, 1024),  # DINOv2-reg: 4
+        "pool_grid": (0, 4096),
+    },
+    "ProjectorConfig": {"input_dim": (1, 1 << 20), "output_dim": (1, 1 << 20)},
+    "VLAConfig": {"n_action_bins": (1, 65536)},  # OpenVLA: 256
+}
 
 
 @dataclass(frozen=True)
@@ -47,7 +90,7 @@ class RopeScaling:
 
     def __post_init__(self):
         _check_choice("rope_type", self.rope_type, ROPE_TYPES)
-        _check_positive(self, ("factor", "low_freq_factor", "original_max_position_embeddings"))
+        _check_ranges(self)
         if self.rope_type == "llama3" and self.high_freq_factor <= self.low_freq_factor:
             raise EdgeNavError("rope_scaling.high_freq_factor must exceed low_freq_factor")
 
@@ -74,14 +117,12 @@ class LlamaConfig:
     name: str = "custom"
 
     def __post_init__(self):
+        _check_ranges(self, ("num_attention_heads", "hidden_size"))  # before dividing by them
         if self.num_key_value_heads is None:
             object.__setattr__(self, "num_key_value_heads", self.num_attention_heads)
         if self.head_dim is None:
             object.__setattr__(self, "head_dim", self.hidden_size // self.num_attention_heads)
-        _check_positive(self, ("hidden_size", "intermediate_size", "num_hidden_layers",
-                               "num_attention_heads", "num_key_value_heads", "vocab_size",
-                               "head_dim", "max_position_embeddings", "rms_norm_eps",
-                               "rope_theta"))  # fmt: skip
+        _check_ranges(self)
         _check_choice("hidden_act", self.hidden_act, ("silu",))
         if self.num_attention_heads % self.num_key_value_heads:
             raise EdgeNavError(
@@ -90,6 +131,7 @@ class LlamaConfig:
             )
         if self.head_dim % 2:
             raise EdgeNavError(f"head_dim={self.head_dim} must be even for rotary embeddings")
+        _check_fits(self)
 
 
 @dataclass(frozen=True)
@@ -115,9 +157,7 @@ class ViTConfig:
     name: str = "vit"
 
     def __post_init__(self):
-        _check_positive(self, ("hidden_size", "num_hidden_layers", "num_attention_heads",
-                               "intermediate_size", "image_size", "patch_size", "num_channels",
-                               "layer_norm_eps"))  # fmt: skip
+        _check_ranges(self)
         _check_choice("hidden_act", self.hidden_act, VIT_ACTS)
         if self.hidden_size % self.num_attention_heads:
             raise EdgeNavError(f"hidden_size={self.hidden_size} not divisible by heads")
@@ -126,10 +166,13 @@ class ViTConfig:
         if not 1 <= self.used_layers <= self.num_hidden_layers:
             n = self.num_hidden_layers
             raise EdgeNavError(f"feature_layer={self.feature_layer} outside 1..{n} or -{n}..-1")
-        if self.register_tokens < 0:
-            raise EdgeNavError(f"register_tokens={self.register_tokens} must be >= 0")
+        if self.num_patches + self.num_prefix_tokens > MAX_TOKENS:
+            raise EdgeNavError(
+                f"image_size={self.image_size} / patch_size={self.patch_size}: "
+                f"{self.num_patches} patches, more than the {MAX_TOKENS} tokens of a pass"
+            )
         side = self.image_size // self.patch_size
-        if self.pool_grid < 0 or (self.pool_grid and side % self.pool_grid):
+        if self.pool_grid and side % self.pool_grid:
             raise EdgeNavError(
                 f"pool_grid={self.pool_grid} must be 0 or divide the {side}x{side} patch grid"
             )
@@ -173,7 +216,7 @@ class ProjectorConfig:
 
     def __post_init__(self):
         _check_choice("projector.type", self.type, PROJECTOR_TYPES)
-        _check_positive(self, ("input_dim", "output_dim"))
+        _check_ranges(self)
 
     @property
     def dims(self) -> list[int]:
@@ -201,6 +244,7 @@ class VLAConfig:
     name: str = "custom-vla"
 
     def __post_init__(self):
+        _check_ranges(self)
         if not self.vision:
             raise EdgeNavError("vision_configs: at least one vision encoder is required")
         if len({v.num_tokens for v in self.vision}) != 1:
@@ -212,6 +256,10 @@ class VLAConfig:
         if self.map_vision is not None:
             _check_projector("map_projector", self.map_projector, self.map_vision.out_dim,
                              self.text.hidden_size)  # fmt: skip
+        if self.vision_tokens > MAX_TOKENS:
+            raise EdgeNavError(f"{self.vision_tokens} vision tokens: a pass has at most "
+                               f"{MAX_TOKENS}")  # fmt: skip
+        _check_fits(self)
 
     @property
     def num_patches(self) -> int:
@@ -245,11 +293,32 @@ def _check_projector(name: str, proj: ProjectorConfig, width: int, hidden: int) 
         raise EdgeNavError(f"{name} output_dim must equal text_config.hidden_size ({hidden})")
 
 
-def _check_positive(cfg: Any, names: tuple[str, ...]) -> None:
-    for n in names:
+def _check_ranges(cfg: Any, names: tuple[str, ...] | None = None) -> None:
+    """The fields ``names`` (default: all in RANGES) within their physical range."""
+    ranges = RANGES[type(cfg).__name__]
+    for n in names or ranges:
+        lo, hi = ranges[n]
         v = getattr(cfg, n)
-        if not (v > 0 and math.isfinite(v)):
-            raise EdgeNavError(f"{n}={v!r} must be a positive finite number")
+        if not lo <= v <= hi:  # also refuses NaN
+            raise EdgeNavError(f"{n}={v!r} is outside {lo}..{hi}")
+
+
+@cache
+def largest_module_bytes() -> float:
+    """DRAM of the largest Jetson Orin profile orin_emu ships."""
+    from orin_emu.profile import list_profiles, load_profile
+
+    return max(load_profile(name).dram_gb for name in list_profiles()) * 1e9
+
+
+def _check_fits(cfg: ArchConfig) -> None:
+    """Refuse a model whose 4-bit weights alone exceed the largest Orin module's DRAM."""
+    need = total_params(cfg) * MIN_BYTES_PER_PARAM
+    if need > largest_module_bytes():
+        raise EdgeNavError(
+            f"{cfg.name}: {total_params(cfg):.3g} parameters need {need / 1e9:.0f} GB even at "
+            f"4 bits, more than the largest Orin module's {largest_module_bytes() / 1e9:.0f} GB"
+        )
 
 
 def _check_choice(name: str, value: str, allowed: tuple[str, ...]) -> None:
