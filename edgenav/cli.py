@@ -4,21 +4,26 @@ One subcommand per module, found through a registry.
 
 Each command module in ``edgenav.commands`` exposes ``register(subparsers)``, which adds its
 parser and sets ``func``. Bad input (``EdgeNavError`` / ``EmuError``, or an argparse error) is
-one line on stderr and exit status 2; ``--debug`` shows the traceback instead. A warning about
-damage that was repaired (``EmuWarning`` / ``EdgeNavWarning``: a cache entry rebuilt) is one
-line too.
+one line on stderr and exit status 2; ``--debug`` shows the traceback instead. So is a failed
+write (an OSError: a full disk, a folder that cannot be written, stdout on /dev/full), named by
+its file (``<stdout>`` for the output itself); a closed pipe (``| head``) exits quietly with
+the status of a process killed by SIGPIPE, as Unix tools do. A warning about damage that was
+repaired (``EmuWarning`` / ``EdgeNavWarning``: a cache entry rebuilt) is one line too.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
+import signal
 import sys
 import warnings
 
 from edgenav.errors import EdgeNavError, EdgeNavWarning
 from orin_emu.errors import EmuError, EmuWarning
 
+EXIT_PIPE = 128 + signal.SIGPIPE  # what a shell reports for a process killed by SIGPIPE
 # Subcommand name -> module in edgenav.commands. Modules are imported lazily so that
 # `edgenav env ...` does not pay for importing torch and onnx.
 COMMANDS: dict[str, str] = {
@@ -59,6 +64,21 @@ def _show_warning(message, category, filename, lineno, file=None, line=None) -> 
 _SHOW_WARNING = warnings.showwarning
 
 
+def _release_stdout() -> None:
+    """If stdout cannot take what is buffered, point it at /dev/null, so that the exit's own
+    flush does not print a second error."""
+    try:
+        sys.stdout.flush()
+    except OSError:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+
+
+def _describe(err: Exception) -> str:
+    if isinstance(err, OSError):  # a write without a file name is the output (stdout) itself
+        return f"{err.filename or '<stdout>'}: {err.strerror or err}"
+    return str(err)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     debug = "--debug" in argv
@@ -66,11 +86,17 @@ def main(argv: list[str] | None = None) -> int:
         warnings.showwarning = _show_warning
         try:
             args = build_parser(argv).parse_args(argv)
-            return int(args.func(args) or 0)
-        except (EdgeNavError, EmuError) as err:
+            code = int(args.func(args) or 0)
+            sys.stdout.flush()  # a full disk or a closed pipe shows here, not at exit
+            return code
+        except BrokenPipeError:
+            _release_stdout()
+            return EXIT_PIPE
+        except (EdgeNavError, EmuError, OSError) as err:
             if debug:
                 raise
-            print(f"edgenav: error: {err}", file=sys.stderr)
+            print(f"edgenav: error: {_describe(err)}", file=sys.stderr)
+            _release_stdout()
             return 2
 
 

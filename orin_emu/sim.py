@@ -47,7 +47,7 @@ from orin_emu.profile import PowerMode, Profile
 from orin_emu.report import RunResult
 from orin_emu.runtime import NF4_KERNELS, Runtime, get_runtime
 from orin_emu.stats import StepMetrics, Timeline
-from orin_emu.workload import StepPlan, WorkloadOptions, build_plan
+from orin_emu.workload import StepPlan, WorkloadOptions, build_plan, check_seed
 
 BURST_MS = 100.0  # assumption: bursty co-located work (perception/SLAM) at ~10 Hz granularity
 BG_DRAM_GBS_PER_CORE = 4.0  # assumption: mixed CPU work, ~1/4 of an A78AE core's stream bandwidth
@@ -103,8 +103,7 @@ class SimConfig:
             raise EmuError(f"--nf4-kernel {self.nf4_kernel!r}: allowed: {', '.join(NF4_KERNELS)}")
         check_thermal_options(self.profile, self.ambient_c, self.cooling, self.clock_cap)
         self.profile.mode(self.power_mode)  # unknown power mode: EmuError naming the allowed
-        if not isinstance(self.seed, int) or not 0 <= self.seed < 2**63:
-            raise EmuError(f"--seed {self.seed}: must be an integer in 0..2**63-1")
+        check_seed(self.seed)
 
     @property
     def mode(self) -> PowerMode:

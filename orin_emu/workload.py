@@ -27,6 +27,7 @@ FRAME_PREPROCESS_US = 1000.0  # assumption, see module docstring
 DEFAULT_PROMPT_TOKENS = 24  # a short navigation instruction (OpenVLA's prompt template + task)
 MAX_STEPS = 10_000_000  # assumption: ~12 emulated days of 10 Hz control; bounds run time
 MAX_NEW_TOKENS = 65536  # half the longest context (MAX_TOKENS): room for the prompt
+SEED_LIMIT = 2**63  # seeds are integers in 0..SEED_LIMIT-1 (numpy's SeedSequence takes >= 0)
 
 
 @dataclass(frozen=True)
@@ -329,10 +330,17 @@ for _name, _plan in (
     WORKLOADS.register(Workload(_name, _plan))
 
 
+def check_seed(seed) -> int:
+    """The one seed rule of the toolkit (emulator and environment): an integer in
+    0..SEED_LIMIT-1."""
+    if not isinstance(seed, int) or isinstance(seed, bool) or not 0 <= seed < SEED_LIMIT:
+        raise EmuError(f"--seed {seed}: must be an integer in 0..2**63-1")
+    return seed
+
+
 def check_options(opts: WorkloadOptions, num_layers: int | None = None) -> None:
     """Range checks (the depth bound only once ``num_layers`` is known): one-line errors."""
-    if not isinstance(opts.seed, int) or not 0 <= opts.seed < 2**63:
-        raise EmuError(f"--seed {opts.seed}: must be an integer in 0..2**63-1")
+    check_seed(opts.seed)
     if not 1 <= opts.steps <= MAX_STEPS:
         raise EmuError(f"--steps {opts.steps}: must be in 1..{MAX_STEPS}")
     for flag, value, hi in (

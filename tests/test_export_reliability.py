@@ -158,3 +158,13 @@ def test_a_cache_that_is_a_file_or_unwritable_is_one_line(tiny_arch, monkeypatch
     assert main(tiny_arch["argv"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and f"$EDGENAV_CACHE={cache}" in err, err
+
+
+def test_export_to_a_bad_out_is_one_line_before_any_work(tmp_path, capsys):
+    taken = tmp_path / "taken"
+    taken.write_text("mine")
+    for out, why in ((taken, "not a folder"), (Path("/proc/edgenav-export"), "/proc")):
+        assert main(["export", "--variant", "fp16", "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and f"--out {out}" in err and why in err, err
+    assert taken.read_text() == "mine"

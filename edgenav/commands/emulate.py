@@ -13,6 +13,7 @@ import json
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from edgenav.commands.args import comma_list
 from edgenav.errors import EdgeNavError
 from orin_emu.formats import FORMATS
 from orin_emu.runtime import NF4_KERNELS, RUNTIMES
@@ -22,22 +23,8 @@ if TYPE_CHECKING:
     from orin_emu.report import RunResult
 
 
-def _list_of(cast: type, what: str):
-    """An argparse type for comma-separated values, e.g. ``6,12,18``."""
-
-    def parse(text: str) -> tuple:
-        try:
-            return tuple(cast(x) for x in text.split(",") if x.strip())
-        except ValueError:
-            raise argparse.ArgumentTypeError(
-                f"expected comma-separated {what}, got {text!r}"
-            ) from None
-
-    return parse
-
-
-_int_list = _list_of(int, "integers")
-_float_list = _list_of(float, "numbers")
+_int_list = comma_list(int, "integers")
+_float_list = comma_list(float, "numbers")
 
 
 def _exit_layers(args: argparse.Namespace) -> tuple[int, ...]:

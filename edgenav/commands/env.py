@@ -18,8 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
+from edgenav.commands.args import comma_list, seed
 from edgenav.errors import EdgeNavError
-from edgenav.paths import cache_dir
+from edgenav.paths import cache_dir, output_file, output_folder
 
 AGENTS = ("oracle", "random")
 DEFAULT_SCENES = {"test": 3, "val": 2, "train": 8}  # per family (episodes.generate_dataset)
@@ -32,10 +33,14 @@ def register(sub) -> None:
 
     g = env_sub.add_parser("generate", help="procedural scenes + ObjectNav v1 episodes")
     g.add_argument("--out", required=True, type=Path, help="output folder")
-    g.add_argument("--families", default="apartment,house,office,cluttered")
+    g.add_argument(
+        "--families",
+        type=comma_list(str, "family names"),
+        default="apartment,house,office,cluttered",
+    )
     g.add_argument("--scenes", default=None, help="scenes per family: N or train=8,val=2,test=3")
     g.add_argument("--episodes", type=int, default=DEFAULT_EPISODES_PER_SCENE, help="per scene")
-    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--seed", type=seed, default=0)
     g.set_defaults(func=cmd_generate)
 
     b = env_sub.add_parser("bench", help="run an agent on episodes and report Habitat metrics")
@@ -54,22 +59,24 @@ def register(sub) -> None:
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--agent", choices=AGENTS, default="oracle")
     p.add_argument("--split", default="test", choices=("train", "val", "test"))
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=seed, default=0)
     p.add_argument("--data", type=Path, default=None, help="dataset folder (from env generate)")
 
 
 def _parse_scenes(text: str | None) -> dict[str, int] | None:
+    """N (every split) or split=N pairs; each count >= 1 (leave a split out to skip it)."""
     if text is None:
         return None
     try:
         if "=" not in text:
-            return {split: int(text) for split in DEFAULT_SCENES}
-        pairs = (item.split("=") for item in text.split(","))
-        counts = {k.strip(): int(v) for k, v in pairs}
+            counts = {split: int(text) for split in DEFAULT_SCENES}
+        else:
+            pairs = (item.split("=") for item in text.split(","))
+            counts = {k.strip(): int(v) for k, v in pairs}
     except ValueError:
         raise EdgeNavError(f"--scenes {text!r}: expected N or train=8,val=2,test=3") from None
-    if any(n < 0 for n in counts.values()):
-        raise EdgeNavError(f"--scenes {text!r}: counts must be >= 0")
+    if any(n < 1 for n in counts.values()):
+        raise EdgeNavError(f"--scenes {text!r}: counts must be >= 1 (leave a split out instead)")
     return counts
 
 
@@ -78,10 +85,9 @@ def cmd_generate(args) -> int:
 
     if args.episodes < 1:
         raise EdgeNavError(f"--episodes {args.episodes}: must be >= 1")
-    families = tuple(f.strip() for f in args.families.split(",") if f.strip())
-    paths = generate_dataset(
-        args.out, families, _parse_scenes(args.scenes), args.episodes, seed=args.seed
-    )
+    scenes = _parse_scenes(args.scenes)
+    paths = generate_dataset(output_folder(args.out), args.families, scenes, args.episodes,
+                             seed=args.seed)  # fmt: skip
     for split, path in paths.items():
         print(f"{split}: {path}")
     return 0
@@ -144,6 +150,7 @@ def cmd_bench(args) -> int:
 def cmd_render(args) -> int:
     from edgenav.env.viz import MapCanvas, episode_frames, save_map, save_video
 
+    output_file(args.out)
     env = _load(args)
     agent = _agent(args.agent, env, args.seed)
     obs, _ = env.reset(options={"episode": args.episode})

@@ -34,12 +34,15 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from edgenav.errors import EdgeNavError
-    from edgenav.model.export import export_variant
     from edgenav.model.variant_table import get_variant
+    from edgenav.paths import output_folder
 
     variant = get_variant(args.variant)
     if args.merge_lora and variant.adapters != "lora":
         raise EdgeNavError(f"--merge-lora: variant {variant.name!r} has no LoRA adapters")
+    output_folder(args.out)  # before torch is imported: a bad --out costs nothing
+    from edgenav.model.export import export_variant
+
     manifest = export_variant(
         variant.name,
         args.scale,

@@ -164,6 +164,8 @@ def test_single_pass_onnx(env, capsys, tmp_path):
         (["--power-mode", "TURBO"], "TURBO"),
         (["--cooling", "liquid-helium"], "liquid-helium"),
         (["--ambient-c", "400"], "--ambient-c"),
+        (["--exit-probs", "0.4,,0.2"], "empty item"),  # the empty item was silently dropped
+        (["--exit-layers", "1,2,"], "empty item"),
     ],
 )
 def test_bad_numbers_and_names_exit_2_with_one_line(env, capsys, extra, where):
