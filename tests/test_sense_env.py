@@ -118,9 +118,17 @@ def test_reset_picks_the_requested_episode_and_rejects_bad_input(env, dataset):
     assert env.sim.yaw == pytest.approx(quaternion_to_yaw(ep.start_rotation))
     with pytest.raises(EdgeNavError, match="no episode"):
         env.reset(options={"episode": "nope"})
+    for bad in ("bad", ["episode"], 3):  # raised AttributeError from inside reset
+        with pytest.raises(EdgeNavError, match=r"options must be a dict"):
+            env.reset(options=bad)
     env.reset(seed=0)
     with pytest.raises(EdgeNavError, match="action"):
         env.step(7)
+    steps = env.sim.steps
+    for bad in (True, False, np.True_, 1.0):  # True was taken as action 1 (MOVE_FORWARD)
+        with pytest.raises(EdgeNavError, match="action"):
+            env.step(bad)
+    assert env.sim.steps == steps
     first = env.reset(seed=5)[0]
     again = env.reset(seed=5)[0]
     np.testing.assert_array_equal(first["rgb"], again["rgb"])  # same seed, same episode

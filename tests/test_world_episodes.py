@@ -124,6 +124,16 @@ def _set(key, value):
     return edit
 
 
+def _nan_view_points(raw):
+    """A NaN view point among the goals of episode 3 (the first episode that uses them)."""
+    ep = raw["episodes"][3]
+    key = f"{ep['scene_id'].rsplit('/', 1)[-1]}_{ep['object_category']}"
+    used_before = {f"{e['scene_id'].rsplit('/', 1)[-1]}_{e['object_category']}"
+                   for e in raw["episodes"][:3]}  # fmt: skip
+    assert key not in used_before, "the fixture's episode 3 shares its goals with an earlier one"
+    raw["goals_by_category"][key][0]["view_points"][0]["agent_state"]["position"][0] = math.nan
+
+
 @pytest.mark.parametrize(
     "name, make, pattern",
     [
@@ -157,6 +167,35 @@ def _set(key, value):
             "nokey",
             lambda p, d: _rewrite(p, d, lambda r: r["episodes"][3].pop("start_rotation")),
             "episode .*: missing key",
+        ),
+        *(
+            (
+                f"start-{name}",
+                lambda p, d, v=value: _rewrite(p, d, _set("start_position", v)),
+                "episode .*: bad start position/rotation .*start_position",
+            )
+            for name, value in (
+                ("nan", [float("nan"), 0.0, 1.0]),
+                ("inf", [1.0, 0.0, math.inf]),
+                ("bool", [True, 0.0, 1.0]),
+            )
+        ),
+        *(
+            (
+                f"rotation-{name}",
+                lambda p, d, v=value: _rewrite(p, d, _set("start_rotation", v)),
+                "episode .*: bad start position/rotation .*start_rotation",
+            )
+            for name, value in (
+                ("nan", [0.0, float("nan"), 0.0, 1.0]),
+                ("inf", [0.0, 1.0, 0.0, -math.inf]),
+                ("zero", [0.0] * 4),
+            )
+        ),
+        (
+            "viewpoint-nan",
+            lambda p, d: _rewrite(p, d, _nan_view_points),
+            "episode .*: goals .*: bad view point .*not finite",
         ),
     ],
 )

@@ -233,6 +233,17 @@ def generate_dataset(
 _EPISODE_KEYS = ("episode_id", "scene_id", "start_position", "start_rotation", "object_category")
 
 
+def finite_numbers(values, n: int, what: str) -> list[float]:
+    """``values`` as ``n`` finite floats (not bools, not NaN or inf); ValueError naming
+    ``what`` otherwise (a NaN start used to reach the expert, and the compass, as NaN)."""
+    ok = isinstance(values, list | tuple) and len(values) == n
+    if not ok or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in values):
+        raise ValueError(f"{what} must be {n} numbers, got {values!r}")
+    if not all(math.isfinite(v) for v in values):
+        raise ValueError(f"{what} {values!r} is not finite")
+    return [float(v) for v in values]
+
+
 class EpisodeDataset:
     """A loaded, validated episode file; scenes and goal fields are loaded once and cached."""
 
@@ -246,6 +257,7 @@ class EpisodeDataset:
         self._scenes: dict[str, Scene] = {}
         self._grids: dict[str, NavGrid] = {}
         self._fields: dict[tuple[str, int], GoalField] = {}
+        self._checked_goals: set[str] = set()
         self.episodes = [self._episode(i, e) for i, e in enumerate(data["episodes"])]
 
     def _fail(self, eid, message: str) -> EdgeNavError:
@@ -266,11 +278,11 @@ class EpisodeDataset:
                 f"(known: {', '.join(GOAL_CATEGORIES)})",
             )
         try:
-            x, _, z = (float(v) for v in ep.start_position)
-            if len(ep.start_rotation) != 4:
-                raise ValueError("start_rotation must be a quaternion [x, y, z, w]")
-            [float(v) for v in ep.start_rotation]
-        except (TypeError, ValueError) as e:
+            x, _, z = finite_numbers(ep.start_position, 3, "start_position")
+            _, qy, _, qw = finite_numbers(ep.start_rotation, 4, "start_rotation [x, y, z, w]")
+            if qy == qw == 0.0:
+                raise ValueError("start_rotation has no yaw (y = w = 0)")
+        except ValueError as e:
             raise self._fail(eid, f"bad start position/rotation ({e})") from None
         try:
             scene = self.scene(ep.scene_id)
@@ -282,7 +294,20 @@ class EpisodeDataset:
             )
         if self._goal_key(ep) not in self.goals_by_category:
             raise self._fail(eid, f"no goals {self._goal_key(ep)!r} in goals_by_category")
+        self._check_goals(eid, self._goal_key(ep))
         return ep
+
+    def _check_goals(self, eid, key: str) -> None:
+        """Every view point of the goals under ``key`` has a finite position (checked once)."""
+        if key in self._checked_goals:
+            return
+        try:
+            for goal in self.goals_by_category[key]:
+                for vp in goal["view_points"]:
+                    finite_numbers(vp["agent_state"]["position"], 3, "view point position")
+        except (KeyError, TypeError, ValueError) as e:
+            raise self._fail(eid, f"goals {key!r}: bad view point ({e})") from None
+        self._checked_goals.add(key)
 
     @staticmethod
     def _goal_key(ep: Episode) -> str:

@@ -141,6 +141,8 @@ class ObjectNavEnv(gym.Env):
 
     # ---- gymnasium API ---------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if options is not None and not isinstance(options, dict):
+            raise EdgeNavError(f"reset(options={options!r}): options must be a dict or None")
         super().reset(seed=seed)
         ep = self._choose(options or {})
         scene = self.dataset.scene(ep.scene_id)
@@ -157,7 +159,8 @@ class ObjectNavEnv(gym.Env):
         t0, c0 = time.perf_counter(), time.process_time()
         if self.sim is None:
             raise EdgeNavError("ObjectNavEnv.step() called before reset()")
-        if not (isinstance(action, int | np.integer) and 0 <= action < len(ACTIONS)):
+        integer = isinstance(action, int | np.integer) and not isinstance(action, bool)
+        if not (integer and 0 <= action < len(ACTIONS)):
             raise EdgeNavError(f"action {action!r} is not one of {dict(enumerate(ACTIONS))}")
         self.sim.step(int(action))  # raises after the episode ended
         obs = self._observe()
