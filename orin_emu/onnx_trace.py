@@ -58,6 +58,9 @@ SHAPE_OPS = {"Shape", "Size"}
 SAME_DATA_OPS = {"Transpose", "Cast", "Reshape", "Identity", "Squeeze", "Unsqueeze", "Flatten"}
 TYPE_ONLY_SECOND = {"CastLike"}  # the second input only lends its dtype
 STRIP_ABOVE = 1024  # integer initializers up to this size keep their data (shape arithmetic)
+# inputs whose values decide an output's shape: small ones keep their data whatever their type
+# (Resize's float scales: ONNX shape inference needs them to shape the output)
+SHAPE_INPUTS = {"Resize": (2, 3), "Upsample": (1,)}
 _INT_TYPES = {2, 3, 4, 5, 6, 7, 12, 13}
 _FLOAT_TYPES = {1, 10, 11, 16}
 _ONNX_DTYPES = {
@@ -117,9 +120,15 @@ def load_model(model: str | Path | onnx.ModelProto) -> tuple[onnx.ModelProto, st
     try:
         onnx.checker.check_model(proto)
     except onnx.checker.ValidationError as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else "invalid"
-        raise EmuError(f"invalid ONNX graph {label}: {first}") from None
+        raise EmuError(f"invalid ONNX graph {label}: {one_line(exc)}") from None
     return proto, label, weights
+
+
+def one_line(exc: Exception) -> str:
+    """The whole of an onnx/ORT message on one line: its first line alone is cut mid-sentence
+    and leaves out the "==> Context: ... Name: <node>" that says where."""
+    text = " ".join(line.strip().removeprefix("==> ") for line in str(exc).splitlines())
+    return " ".join(text.split()) or type(exc).__name__
 
 
 def _check_external_data(proto: onnx.ModelProto, folder: Path | None, label: str) -> None:
@@ -215,14 +224,20 @@ def _node_name(node: onnx.NodeProto, idx: int) -> str:
 def _strip_weights(proto: onnx.ModelProto) -> None:
     """Turn weights into data-free graph inputs: inference needs only their shapes, and the
     optimizer must not merge weights that happen to hold equal values. Small integer tensors
-    (reshape targets, axes) keep their data."""
+    (reshape targets, axes) and small SHAPE_INPUTS (Resize scales) keep their data."""
     graph = proto.graph
     declared = {i.name for i in graph.input}
+    shaping = {
+        node.input[i]
+        for node in graph.node
+        for i in SHAPE_INPUTS.get(node.op_type, ())
+        if i < len(node.input)
+    }
     keep = []
     for init in graph.initializer:
         external = init.data_location == onnx.TensorProto.EXTERNAL
-        small_int = init.data_type in _INT_TYPES and math.prod(init.dims) <= STRIP_ABOVE
-        if small_int and not external:
+        kept_type = init.data_type in _INT_TYPES or init.name in shaping
+        if kept_type and math.prod(init.dims) <= STRIP_ABOVE and not external:
             keep.append(init)
             continue
         if init.name not in declared:
@@ -303,7 +318,7 @@ def infer_shapes(proto: onnx.ModelProto, label: str) -> tuple[onnx.ModelProto, d
         except onnx.shape_inference.InferenceError:
             inferred = onnx.shape_inference.infer_shapes(proto, strict_mode=False, data_prop=True)
     except onnx.shape_inference.InferenceError as exc:
-        raise EmuError(f"shape inference failed on {label}: {str(exc).splitlines()[0]}") from None
+        raise EmuError(f"shape inference failed on {label}: {one_line(exc)}") from None
     shapes = _shape_map(inferred)
     if _needed(inferred) - shapes.keys() and _apply_known_shapes(inferred, shapes):
         return infer_shapes(inferred, label)

@@ -394,3 +394,35 @@ def test_einsum_flops():
     )
     (node,) = trace_onnx(m)
     assert node.flops == 2 * 2 * 3 * 4 * 5 and node.kind == "gemm"
+
+
+def test_checker_errors_are_whole_and_name_the_node(tmp_path):
+    bad = model(
+        [helper.make_node("Relu", ["x", "x"], ["y"], name="my_relu")],
+        [("x", F16, [1, 8])],
+        [("y", F16, [1, 8])],
+    )
+    with pytest.raises(EmuError) as err:
+        trace_onnx(bad)
+    message = str(err.value)
+    assert "\n" not in message and "input size 2 not in range" in message
+    assert "Name: my_relu OpType: Relu" in message  # the checker's second line, cut before
+
+
+def test_resize_with_float_scales_is_priced_as_onnxruntime_runs_it(tmp_path):
+    import onnxruntime as ort
+
+    scales = numpy_helper.from_array(np.array([1, 1, 2, 2], np.float32), "scales")
+    graph = model(
+        [helper.make_node("Resize", ["x", "", "scales"], ["r"], mode="nearest", name="up"),
+         helper.make_node("Relu", ["r"], ["y"], name="relu")],
+        [("x", F32, [1, 3, 8, 8])],
+        [("y", F32, ["n", "c", "h", "w"])],
+        [scales],
+    )  # fmt: skip
+    path = tmp_path / "resize.onnx"
+    onnx.save(graph, path)
+    ran = ort.InferenceSession(str(path)).run(None, {"x": np.ones((1, 3, 8, 8), np.float32)})
+    up = only(trace_onnx(path), "Resize")
+    assert up.outputs[0].shape == ran[0].shape == (1, 3, 16, 16)
+    assert up.bytes_written == 3 * 16 * 16 * 4
