@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import logging
 import os
 import signal
 import sys
@@ -79,9 +80,21 @@ def _describe(err: Exception) -> str:
     return str(err)
 
 
+def _show_debug() -> None:
+    """--debug: the ``edgenav`` logger's DEBUG records on stderr (once per process)."""
+    log = logging.getLogger("edgenav")
+    if not log.handlers:
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("edgenav: debug: %(message)s"))
+        log.addHandler(handler)
+    log.setLevel(logging.DEBUG)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     debug = "--debug" in argv
+    if debug:
+        _show_debug()
     with warnings.catch_warnings():
         warnings.showwarning = _show_warning
         try:

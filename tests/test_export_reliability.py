@@ -168,3 +168,61 @@ def test_export_to_a_bad_out_is_one_line_before_any_work(tmp_path, capsys):
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and f"--out {out}" in err and why in err, err
     assert taken.read_text() == "mine"
+
+
+# bitsandbytes logs its kernels-community line on AVX512-BF16 CPUs only: pretend to be one.
+AVX512_BF16 = """
+import importlib.abc, importlib.util, sys
+sys.modules["kernels"] = None  # the hub kernel cannot load (offline, or not installed)
+
+class ReportBF16(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path, target=None):
+        if name != "bitsandbytes.functional":
+            return None
+        sys.meta_path.remove(self)
+        spec = importlib.util.find_spec(name)
+        run = spec.loader.exec_module
+
+        def exec_module(module):
+            run(module)
+            module.has_avx512bf16 = lambda: True
+
+        spec.loader.exec_module = exec_module
+        return spec
+
+sys.meta_path.insert(0, ReportBF16())
+from edgenav.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def test_the_harmless_bitsandbytes_line_is_not_printed(tmp_path):
+    import subprocess
+    import sys
+
+    argv = ["export", "--variant", "edgenav-qe", "--out", str(tmp_path / "x"),
+            "--checkpoint", str(tmp_path / "missing.safetensors")]  # fmt: skip
+    done = subprocess.run([sys.executable, "-c", AVX512_BF16, *argv], stderr=subprocess.PIPE,
+                          text=True, timeout=600)  # fmt: skip
+    assert done.returncode == 2
+    assert done.stderr == f"edgenav: error: checkpoint {argv[-1]} does not exist\n", done.stderr
+
+
+def test_under_debug_the_bitsandbytes_line_is_said_once(capsys, caplog):
+    import logging
+
+    from edgenav.cli import _show_debug
+    from edgenav.quant.bnb_notice import BNB_LOGGER, HARMLESS
+
+    _show_debug()
+    try:
+        logging.getLogger(BNB_LOGGER).warning("%s: offline. Please make sure ...", HARMLESS)
+        logging.getLogger(BNB_LOGGER).warning("something else")
+    finally:
+        logging.getLogger("edgenav").setLevel(logging.NOTSET)
+    lines = capsys.readouterr().err.splitlines()
+    assert [x.split(" because")[0] for x in lines] == [
+        "edgenav: debug: bitsandbytes uses its plain CPU 4-bit kernel (same results)"
+    ]
+    kept = [r.getMessage() for r in caplog.records if r.name == BNB_LOGGER]
+    assert kept == ["something else"]  # only the known line is filtered

@@ -1,6 +1,10 @@
 """Quantization for EdgeNav-QE: NF4 (bitsandbytes) + LoRA (peft), INT8 w8a8, GPTQ 4-bit,
-and the ONNX rewrite that turns quantized linears into onnxruntime's quantized operators."""
+and the ONNX rewrite that turns quantized linears into onnxruntime's quantized operators.
 
+``bnb_notice`` is imported first: it filters a harmless bitsandbytes log line, which must be in
+place before any module here imports bitsandbytes."""
+
+from edgenav.quant import bnb_notice  # noqa: F401  (first: see the docstring)
 from edgenav.quant.checkpoint import load_quantized, save_quantized
 from edgenav.quant.gptq import (
     GPTQLinear,
