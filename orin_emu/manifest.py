@@ -275,7 +275,7 @@ def _graph_hashes(value: Any, files: set[str], where: str) -> dict[str, str]:
 
 
 def _check_precision(value: Any, where: str) -> None:
-    if value is not None and value not in FORMATS:
+    if value is not None and (not isinstance(value, str) or value not in FORMATS):
         raise EmuError(f"{where} {value!r} is not one of {', '.join(FORMATS.names())}")
 
 

@@ -270,6 +270,10 @@ class EpisodeDataset:
         missing = [k for k in _EPISODE_KEYS if k not in raw]
         if missing:
             raise self._fail(eid, f"missing key(s) {', '.join(missing)}")
+        texts = ("episode_id", "scene_id", "object_category")
+        wrong = [k for k in texts if not isinstance(raw[k], str)]
+        if wrong:
+            raise self._fail(eid, f"{wrong[0]} must be a string, got {raw[wrong[0]]!r}")
         ep = Episode(**{k: raw[k] for k in _EPISODE_KEYS}, info=raw.get("info") or {})
         if ep.object_category not in CATEGORY_ID:
             raise self._fail(
