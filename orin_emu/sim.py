@@ -330,7 +330,7 @@ class Simulator:
                 energy, flops, pre, dec = yield from self._step(step, route, draw, detailed_steps)
                 latency = self.env.now - start
                 rows.append((latency, energy + own_w * latency, flops, pre, dec))
-                misses += period is not None and self.env.now > (step + 1) * period
+                misses += int(period is not None and self.env.now > (step + 1) * period)
             self.rec.metrics.add(*zip(*rows, strict=True), misses=misses)
 
     def _step(self, step: int, route: int, draw: tuple[list, list, list], detailed_steps: int):
