@@ -13,6 +13,7 @@ import json
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from edgenav.commands.args import comma_list
 from edgenav.errors import EdgeNavError
 from orin_emu.formats import FORMATS
 from orin_emu.runtime import NF4_KERNELS, RUNTIMES
@@ -22,22 +23,8 @@ if TYPE_CHECKING:
     from orin_emu.report import RunResult
 
 
-def _list_of(cast: type, what: str):
-    """An argparse type for comma-separated values, e.g. ``6,12,18``."""
-
-    def parse(text: str) -> tuple:
-        try:
-            return tuple(cast(x) for x in text.split(",") if x.strip())
-        except ValueError:
-            raise argparse.ArgumentTypeError(
-                f"expected comma-separated {what}, got {text!r}"
-            ) from None
-
-    return parse
-
-
-_int_list = _list_of(int, "integers")
-_float_list = _list_of(float, "numbers")
+_int_list = comma_list(int, "integers")
+_float_list = comma_list(float, "numbers")
 
 
 def _exit_layers(args: argparse.Namespace) -> tuple[int, ...]:
@@ -137,13 +124,17 @@ def run(args: argparse.Namespace) -> RunResult:
     check_options(opts)  # before the (slow, cached) export
     model = load_model(args)
     echo = inputs_echo(args, model, mode.name)
-    return run_workload(model, args.workload, opts, cfg, trace_out=args.trace_out, inputs=echo)
+    return run_workload(
+        model, args.workload, opts, cfg, trace_out=args.trace_out, inputs=echo, samples=args.samples
+    )
 
 
 def _main(args: argparse.Namespace) -> int:
+    if args.samples and not args.json:
+        raise EdgeNavError("--samples adds per-step latencies to --json; give --json too")
     result = run(args)
     if args.json:
-        print(json.dumps(result.summary()))
+        print(json.dumps(result.summary(samples=args.samples)))
     else:
         print(result.table())
         if args.trace_out:
@@ -190,6 +181,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--nf4-kernel", choices=NF4_KERNELS, default="bnb")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument(
+        "--samples",
+        action="store_true",
+        help="with --json: add latency_samples_ms, every step's latency (8 bytes a step)",
+    )
     p.add_argument("--trace-out", default=None, help="write a Chrome/Perfetto trace of step 0")
 
 

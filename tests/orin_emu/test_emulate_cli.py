@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import stat
 
 import onnx
 import pytest
@@ -10,43 +11,6 @@ from onnx import TensorProto, helper
 
 from edgenav.cli import main
 
-TINY_VLA = {
-    "model_type": "openvla",
-    "name": "tiny-vla",
-    "vision_configs": [
-        {
-            "name": "tiny-vit",
-            "hidden_size": 32,
-            "num_hidden_layers": 1,
-            "num_attention_heads": 2,
-            "intermediate_size": 64,
-            "image_size": 32,
-            "patch_size": 8,
-            "num_channels": 3,
-            "layer_norm_eps": 1e-6,
-            "hidden_act": "gelu",
-            "class_token": False,
-            "feature_layer": -1,
-            "qkv_bias": True,
-        }
-    ],
-    "projector_config": {"type": "gelu-mlp", "input_dim": 32, "output_dim": 64},
-    "text_config": {
-        "model_type": "llama",
-        "hidden_size": 64,
-        "intermediate_size": 128,
-        "num_hidden_layers": 4,
-        "num_attention_heads": 4,
-        "num_key_value_heads": 2,
-        "vocab_size": 128,
-        "max_position_embeddings": 256,
-        "rms_norm_eps": 1e-5,
-        "rope_theta": 10000.0,
-        "tie_word_embeddings": False,
-        "hidden_act": "silu",
-    },
-    "n_action_bins": 4,
-}
 CONTRACT = {
     "latency_ms",
     "peak_memory_gb",
@@ -61,7 +25,7 @@ PROFILE = ["--profile", "jetson-agx-orin-64gb"]
 
 
 @pytest.fixture(scope="module")
-def env(tmp_path_factory):
+def env(tmp_path_factory, tiny_vla):
     """Private caches and the tiny configs, shared by the module (one export each)."""
     root = tmp_path_factory.mktemp("cli")
     mp = pytest.MonkeyPatch()
@@ -69,10 +33,10 @@ def env(tmp_path_factory):
     mp.setenv("ORIN_EMU_CACHE", str(root / "orin_emu"))
     vla = root / "tiny-vla" / "config.json"
     vla.parent.mkdir()
-    vla.write_text(json.dumps(TINY_VLA))
+    vla.write_text(json.dumps(tiny_vla))
     llm = root / "tiny-llm" / "config.json"
     llm.parent.mkdir()
-    llm.write_text(json.dumps({"name": "tiny-llm", **TINY_VLA["text_config"]}))
+    llm.write_text(json.dumps({"name": "tiny-llm", **tiny_vla["text_config"]}))
     yield {"root": root, "vla": str(vla), "llm": str(llm)}
     mp.undo()
 
@@ -200,6 +164,8 @@ def test_single_pass_onnx(env, capsys, tmp_path):
         (["--power-mode", "TURBO"], "TURBO"),
         (["--cooling", "liquid-helium"], "liquid-helium"),
         (["--ambient-c", "400"], "--ambient-c"),
+        (["--exit-probs", "0.4,,0.2"], "empty item"),  # the empty item was silently dropped
+        (["--exit-layers", "1,2,"], "empty item"),
     ],
 )
 def test_bad_numbers_and_names_exit_2_with_one_line(env, capsys, extra, where):
@@ -227,3 +193,21 @@ def test_bad_model_inputs(env, capsys, tmp_path):
         code, out, err = run(capsys, *base, *extra)
         assert code == 2, (extra, err)
         assert len(err.strip().splitlines()) == 1 and where in err, (extra, err)
+
+
+def test_trace_out_to_a_full_disk_is_one_line_and_the_device_stays(env, capsys, char_device):
+    full = char_device("full", 7)
+    code, out, err = run(capsys, *nav(env, "--trace-out", full))
+    assert code == 2 and out == "" and len(err.strip().splitlines()) == 1
+    assert "No space left on device" in err and str(full) in err
+    assert stat.S_ISCHR(full.stat().st_mode)
+
+
+def test_json_has_per_step_samples_only_on_request(env, capsys):
+    code, out, _ = run(capsys, *nav(env, "--json"))
+    assert code == 0 and "latency_samples_ms" not in json.loads(out)
+    code, out, _ = run(capsys, *nav(env, "--json", "--samples"))
+    samples = json.loads(out)["latency_samples_ms"]
+    assert code == 0 and len(samples) == 40 and min(samples) > 0
+    code, out, err = run(capsys, *nav(env, "--samples"))
+    assert code == 2 and "--samples" in err and len(err.strip().splitlines()) == 1
