@@ -42,7 +42,7 @@ from edgenav.model.variants import (
     build_variant,
     get_variant,
 )
-from edgenav.quant import add_lora, dequantized_copy, merge_lora, quantized_weights
+from edgenav.quant import add_lora, dequantized_copy, lora_layers, merge_lora, quantized_weights
 from edgenav.quant.onnx_ops import quantize_onnx_linears
 from orin_emu.atomic import atomic_write
 from orin_emu.manifest import Manifest, SegmentSpec
@@ -106,12 +106,12 @@ def _decoder_rewrite(weights_kind: str, qweights: dict | None):
     return post
 
 
-def _weightless_lam(scale: str, variant_name: str) -> NavLAM:
+def _weightless_lam(scale: str, variant_name: str, lora_r: int = LORA["r"]) -> NavLAM:
     """Meta-device FP16 LAM with the variant's adapters (weights are declared, not held)."""
     variant = get_variant(variant_name)
     lam = build_lam(scale, device="meta").to(torch.float16)
     if variant.adapters == "lora":
-        add_lora(lam, r=LORA["r"], alpha=LORA["alpha"], targets=LORA["targets"])
+        add_lora(lam, r=lora_r, alpha=LORA["alpha"], targets=LORA["targets"])
     lam.variant = variant
     return lam
 
@@ -122,8 +122,10 @@ def build_export_model(
     checkpoint: str | None = None,
     merge: bool = False,
     calib: Batches | None = None,
+    lora_r: int = LORA["r"],
 ) -> tuple[NavLAM, NavLAM, dict | None]:
-    """(torch model as it runs, float view to trace, quantized weights or None when weightless)."""
+    """(torch model as it runs, float view to trace, quantized weights or None when weightless);
+    ``lora_r``: the adapters' rank (LoRA variants)."""
     if scale not in SCALES:
         raise EdgeNavError(f"unknown scale {scale!r}; valid: {', '.join(SCALES)}")
     if scale not in WEIGHTED_SCALES:
@@ -131,11 +133,11 @@ def build_export_model(
             raise EdgeNavError(
                 f"--checkpoint needs a weighted scale ({', '.join(WEIGHTED_SCALES)})"
             )
-        lam = _weightless_lam(scale, variant)
+        lam = _weightless_lam(scale, variant, lora_r)
         if merge:
             merge_lora(lam)
         return lam, lam, None
-    lam = build_variant(variant, scale, checkpoint, calib=calib)
+    lam = build_variant(variant, scale, checkpoint, calib=calib, lora_r=lora_r)
     if merge:
         merge_lora(lam)
     return lam, dequantized_copy(lam), quantized_weights(lam)
@@ -150,15 +152,17 @@ def export_variant(
     checkpoint: str | None = None,
     lam: NavLAM | None = None,
     calib: Batches | None = None,
+    lora_r: int = LORA["r"],
 ) -> Path:
     """Write DIR/<segment>.onnx + DIR/manifest.json; returns the manifest path.
 
     ``lam`` exports an already-built (e.g. trained) weighted model of that variant instead;
-    ``calib`` feeds GPTQ/INT8 calibration (default: random env-shaped observations).
+    ``calib`` feeds GPTQ/INT8 calibration (default: random env-shaped observations);
+    ``lora_r`` the adapters' rank when the model is built here.
     """
     spec = get_variant(variant)
     if lam is None:
-        lam, flat, qweights = build_export_model(variant, scale, checkpoint, merge, calib)
+        lam, flat, qweights = build_export_model(variant, scale, checkpoint, merge, calib, lora_r)
     else:
         flat, qweights = dequantized_copy(lam), quantized_weights(lam)
     weightless = qweights is None
@@ -194,7 +198,9 @@ def _finish_manifest(path: Path, lam: NavLAM, spec, merge: bool) -> None:
         "weights": spec.weights,
         "adapters": spec.adapters,
         "exit_policy": spec.exits,
-        "lora": {**LORA, "targets": list(LORA["targets"]), "merged": merge} if lora else None,
+        "lora": {**LORA, "r": _lora_rank(lam), "targets": list(LORA["targets"]), "merged": merge}
+        if lora
+        else None,
         "inputs": {
             "frame": "RGB-D/RGB resized to the ViT input",
             "egomap": "egocentric map (explored/obstacle/visited/colour/height, two scales)",
@@ -206,6 +212,12 @@ def _finish_manifest(path: Path, lam: NavLAM, spec, merge: bool) -> None:
     extra = {**manifest.extra, "order": _run_order(segments), "lam": lam_info}
     manifest = replace(manifest, segments=segments, extra=extra)
     atomic_write(path, (json.dumps(manifest.to_json(), indent=2) + "\n").encode())
+
+
+def _lora_rank(lam: NavLAM) -> int:
+    """The rank of the model's adapters (the paper's r unless they were built otherwise)."""
+    layers = lora_layers(lam)
+    return int(layers[0][1].r["default"]) if layers else LORA["r"]
 
 
 def _run_order(segments: tuple[SegmentSpec, ...]) -> list[str]:

@@ -31,7 +31,7 @@ from edgenav.errors import EdgeNavError
 from edgenav.model.checkpoint import load_state, read_state
 from edgenav.model.lam import NavInput, NavLAM
 from edgenav.model.policies import EntropyExit, ExitPolicy, StaticExit, make_policy
-from edgenav.model.variants import Batches, build_variant, get_variant, is_lora_key
+from edgenav.model.variants import LORA, Batches, build_variant, get_variant, is_lora_key
 
 SHIPPED = Path(__file__).resolve().parents[1] / "data" / "lam"
 FILES = ("lam.json", "stage1.safetensors", "stage2.safetensors", "calib.npz")
@@ -65,6 +65,11 @@ class TrainedLAM:
     def tau(self) -> float:
         return float(self.meta["tau"])
 
+    @property
+    def lora_r(self) -> int:
+        """The stage-2 adapters' rank (``lora_r`` in lam.json; the paper's 64 by default)."""
+        return int(self.meta.get("lora_r", LORA["r"]))
+
     def calibration(self, batch: int = 16) -> Batches:
         """GPTQ/INT8 calibration batches (pixels, ids, map) from ``calib.npz``."""
         path = self.root / "calib.npz"
@@ -85,7 +90,8 @@ class TrainedLAM:
         spec = get_variant(variant)
         calib = self.calibration() if spec.weights in ("gptq4", "w8a8") else None
         lam = build_variant(spec.name, self.meta["arch"], str(self.root / "stage1.safetensors"),
-                            calib=calib, exit_layers=self.meta["exit_layers"])  # fmt: skip
+                            calib=calib, exit_layers=self.meta["exit_layers"],
+                            lora_r=self.lora_r)  # fmt: skip
         if spec.adapters == "lora":
             path = self.root / "stage2.safetensors"
             state = read_state(path)

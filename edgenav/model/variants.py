@@ -124,11 +124,13 @@ def build_variant(
     calib: Batches | None = None,
     exit_layers: Iterable[int] = (6, 12, 18),
     seed: int = 0,
+    lora_r: int = LORA["r"],
 ) -> NavLAM:
     """The variant's model: float LAM (+ checkpoint) -> quantized decoder -> adapters.
 
     ``checkpoint``: safetensors of the float LAM; LoRA adapter keys in it (a trained QLoRA
-    model's adapters) are loaded after the adapters are attached.
+    model's adapters) are loaded after the adapters are attached. ``lora_r``: the adapters'
+    rank (the paper's 64; the LoRA-rank sweep trains others).
     """
     variant = get_variant(name)
     lam = build_lam(arch, tuple(exit_layers), seed=seed)
@@ -139,7 +141,7 @@ def build_variant(
         calib = calibration_batches(lam, seed=seed)
     lam = WEIGHTS[variant.weights](lam, calib or [])
     if variant.adapters == "lora":
-        add_lora(lam, r=LORA["r"], alpha=LORA["alpha"], targets=LORA["targets"])
+        add_lora(lam, r=lora_r, alpha=LORA["alpha"], targets=LORA["targets"])
     if adapters:
         if variant.adapters != "lora":
             raise EdgeNavError(f"checkpoint {checkpoint} holds LoRA adapters; {name} has none")
