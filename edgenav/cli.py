@@ -25,6 +25,8 @@ COMMANDS: dict[str, str] = {
     "export": "export",
     "train": "train",
     "eval": "eval",
+    "profile": "profile",
+    "sweep": "sweep",
 }
 
 

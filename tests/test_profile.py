@@ -1,0 +1,176 @@
+"""edgenav profile / sweep: same numbers in one process, after a kill + --resume and on a Dask
+LocalCluster; the --json contract; one-line errors with exit status 2.
+
+The trained folder is the shipped one (``$EDGENAV_TEST_CHECKPOINT`` overrides it); the runs are
+tiny (two variants, four episodes in chunks of two, priced on the nano only) so the module
+takes a few minutes.
+"""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from edgenav.cli import main
+from edgenav.profile.execute import Serial, make_executor
+from edgenav.profile.spec import NANO, EmuSpec, EvalSpec, folder_id
+from edgenav.profile.studies import Base, Study, run, standard_figures, variant_cells
+
+VARIANTS = ("fp16", "edgenav-qe")
+
+
+def _checkpoint() -> Path:
+    from edgenav.errors import EdgeNavError
+    from edgenav.model.trained import TrainedLAM
+
+    try:
+        return TrainedLAM.open(os.environ.get("EDGENAV_TEST_CHECKPOINT") or None).root
+    except EdgeNavError as err:
+        pytest.skip(f"no trained LAM folder: {err}")
+
+
+def tiny_study() -> Study:
+    return Study(
+        "tiny", "two variants", "tiny", lambda b: variant_cells(b, VARIANTS), None, standard_figures
+    )
+
+
+def tiny_base(root: Path) -> Base:
+    spec = EvalSpec("edgenav-qe", str(root), folder_id(root), "apartment", 4, chunk=2)
+    return Base(spec, EmuSpec(arch=NANO), (11,))
+
+
+def numbers(outcome) -> dict:
+    """Everything a run reports, without where it was written."""
+    return {
+        "rows": json.dumps(outcome.rows, sort_keys=True, default=str),
+        "tests": json.dumps(outcome.tests, sort_keys=True),
+        "steps": [r.steps.to_dict("list") for r in outcome.results],
+    }
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """The uninterrupted single-process run."""
+    root = _checkpoint()
+    out = tmp_path_factory.mktemp("profile-ref")
+    return root, numbers(run(tiny_study(), tiny_base(root), Serial(), out, resume=False))
+
+
+SCRIPT = """
+import sys
+from pathlib import Path
+sys.path.insert(0, {tests!r})
+from test_profile import tiny_base, tiny_study
+from edgenav.profile.execute import Serial
+from edgenav.profile.studies import run
+run(tiny_study(), tiny_base(Path({root!r})), Serial(), Path({out!r}), resume=True)
+"""
+
+
+def test_killed_run_resumes_to_the_same_numbers(reference, tmp_path):
+    root, expected = reference
+    script = SCRIPT.format(tests=str(Path(__file__).parent), root=str(root), out=str(tmp_path))
+    proc = subprocess.Popen([sys.executable, "-c", script], stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 600
+    while time.monotonic() < deadline and proc.poll() is None:
+        done = list(tmp_path.glob("tiny-*/units/eval-*.pkl"))
+        if done:
+            break
+        time.sleep(0.2)
+    assert proc.poll() is None, "the run finished before it could be killed"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    left = list(tmp_path.glob("tiny-*/units/*.pkl"))
+    assert 1 <= len(left) < 2 * len(VARIANTS), left  # killed part-way, no unit half-written
+    resumed = run(tiny_study(), tiny_base(root), Serial(), tmp_path, resume=True)
+    assert numbers(resumed) == expected
+    table = pd.read_parquet(resumed.store.root / "episodes.parquet")
+    assert len(table) == 4 * len(VARIANTS)
+    assert not table.duplicated(["cell", "seed", "index"]).any()
+
+
+def test_dask_local_cluster_gives_the_same_numbers(reference, tmp_path):
+    distributed = pytest.importorskip("distributed")
+    root, expected = reference
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
+    ) as cluster:
+        executor = make_executor(scheduler=cluster.scheduler_address)
+        try:
+            outcome = run(tiny_study(), tiny_base(root), executor, tmp_path, resume=False)
+        finally:
+            executor.close()
+    assert numbers(outcome) == expected
+
+
+def test_json_contract_and_report(reference, tmp_path):
+    root, _ = reference
+    from edgenav.profile.options import contract
+
+    base = tiny_base(root)
+    outcome = run(tiny_study(), base, Serial(), tmp_path, resume=True)
+    obj = json.loads(contract(outcome, base))
+    assert set(obj) == {
+        "variants",
+        "profile",
+        "power_mode",
+        "arch",
+        "episodes",
+        "seeds",
+        "results_dir",
+    }
+    keys = {
+        "name",
+        "precision",
+        "latency_ms",
+        "peak_memory_gb",
+        "success_rate",
+        "spl",
+        "soft_spl",
+        "achieved_tflops",
+        "exit_ratio",
+        "energy_mj_per_step",
+        "meets_budget",
+    }
+    assert [v["name"] for v in obj["variants"]] == list(VARIANTS)
+    assert all(set(v) == keys for v in obj["variants"])
+    assert set(obj["variants"][0]["latency_ms"]) == {"mean", "ci95", "p50", "p95", "p99"}
+    folder = Path(obj["results_dir"])
+    for name in (
+        "steps.parquet",
+        "episodes.parquet",
+        "summary.csv",
+        "summary.json",
+        "report.md",
+        "report.html",
+    ):
+        assert (folder / name).is_file(), name
+    assert "data:image/png;base64" in (folder / "report.html").read_text()
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["profile", "--episodes", "0"],
+        ["profile", "--episodes", "1001"],
+        ["profile", "--seeds", "x"],
+        ["profile", "--cpu-load", "1.5"],
+        ["profile", "--profile", "no-such-board"],
+        ["profile", "--memory-gb", "-1"],
+        ["profile", "--workers", "-1"],
+        ["profile", "--checkpoint", "/nonexistent"],
+        ["sweep", "no-such-sweep"],
+        ["profile", "--run-id", "a/b"],
+    ],
+)
+def test_bad_arguments_are_one_line_errors(argv, capsys):
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "error" in err, err
