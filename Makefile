@@ -18,9 +18,7 @@ $(STAMP): pyproject.toml | $(BIN)/python
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/edgenav emulate --arch openvla-7b --precision nf4 --profile jetson-agx-orin-64gb \
-		--workload nav-step --exit-layers 6,12,18 --exit-probs 0.3,0.1,0.05 --cpu-load 0.7 \
-		--steps 2000 --seed 0
+	$(BIN)/edgenav profile
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -n 2 tests

@@ -171,6 +171,22 @@ def test_json_contract_and_report(reference, tmp_path):
     ],
 )
 def test_bad_arguments_are_one_line_errors(argv, capsys):
-    assert main(argv) == 2
+    try:
+        status = main(argv)
+    except SystemExit as stop:  # argparse's own errors exit from the parser
+        status = stop.code
+    assert status == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "error" in err, err
+
+
+def test_sweep_registry_is_the_only_list():
+    from edgenav.cli import build_parser
+    from edgenav.profile.sweeps import SWEEPS, docs_table
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    assert docs_table() in readme, "README's sweep table: paste edgenav.profile.sweeps.docs_table()"
+    parser = build_parser(["sweep"])
+    sub = next(a for a in parser._actions if a.dest == "command").choices["sweep"]
+    name = next(a for a in sub._actions if a.dest == "name")
+    assert tuple(name.choices) == SWEEPS.names()

@@ -31,8 +31,8 @@ def one_thread():
         torch.set_num_threads(threads)
 
 
-@lru_cache(maxsize=2)
-def _model(checkpoint: str, variant: str):
+@lru_cache(maxsize=8)
+def model_of(checkpoint: str, variant: str):
     from edgenav.model.trained import TrainedLAM
 
     with one_thread():
@@ -79,7 +79,7 @@ def run_eval_unit(unit: EvalUnit) -> dict[str, pd.DataFrame]:
     spec = unit.spec
     dataset, episodes = episodes_of(spec, unit.seed)
     start, stop = unit.span
-    lam = _model(spec.checkpoint, spec.variant)
+    lam = model_of(spec.checkpoint, spec.variant)
     policy = policy_for(spec, tuple(lam.exit_layers))
     with one_thread():
         result = evaluate(

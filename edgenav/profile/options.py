@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from pathlib import Path
 
 from edgenav.env.benchmark import DEFAULT_FAMILY
@@ -16,6 +17,7 @@ from edgenav.profile.summary import Budget
 from orin_emu.runtime import NF4_KERNELS, RUNTIMES
 
 DEFAULT_EPISODES = 50  # per seed: sized so `edgenav profile` takes < 10 min on 2 cores
+DEFAULT_WORKERS = min(2, os.cpu_count() or 1)  # this machine's two cores
 MAX_EPISODES = 1000  # the paper's count
 ARCHS = (TARGET_ARCH, "nano")  # the export scales: weightless 7B, the trained nano
 
@@ -82,7 +84,10 @@ def add_arguments(p: argparse.ArgumentParser, episodes: int = DEFAULT_EPISODES) 
     )
     run = p.add_argument_group("running")
     run.add_argument(
-        "--workers", type=int, default=1, help="local worker processes (default: 1 = this process)"
+        "--workers",
+        type=int,
+        default=DEFAULT_WORKERS,
+        help="local worker processes; 1: this process (default: %(default)s)",
     )
     run.add_argument("--scheduler", default=None, help="dask.distributed scheduler address")
     run.add_argument("--resume", action="store_true", help="keep the run's finished units")
@@ -142,14 +147,16 @@ def run_command(study, args: argparse.Namespace, **extra) -> int:
 
 
 def contract(outcome, base, **extra) -> str:
-    """The ``--json`` object: rows, then the run's device, episodes, seeds and folder."""
+    """The ``--json`` object: rows, then the run's device, episodes, seeds and folder. A sweep
+    (``extra`` names it) adds each row's swept parameters."""
     from edgenav.profile.summary import json_row
 
     mode = outcome.rows[0]["cost"][outcome.rows[0]["target"]]["power_mode"]
+    params = (lambda r: {"params": r["params"]}) if extra else (lambda r: {})
     return json.dumps(
         {
             **extra,
-            "variants": [json_row(r) for r in outcome.rows],
+            "variants": [json_row(r) | params(r) for r in outcome.rows],
             "profile": base.emu.profile,
             "power_mode": mode,
             "arch": base.emu.arch,

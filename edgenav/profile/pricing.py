@@ -62,6 +62,13 @@ def export_dir(emu: EmuSpec, spec: EvalSpec, lora_r: int) -> Path:
     return cache_root() / "profile" / f"{emu.arch}-{v.weights}-{v.adapters}-{digest(what)}"
 
 
+def export_key(emu: EmuSpec, spec: EvalSpec) -> str:
+    """The unit name of the export ``spec`` needs on ``emu.arch`` (its cache folder's name)."""
+    from edgenav.model.trained import TrainedLAM
+
+    return "export-" + export_dir(emu, spec, TrainedLAM.open(spec.checkpoint).lora_r).name
+
+
 def prepare_export(emu: EmuSpec, spec: EvalSpec) -> Path:
     """The cached export's folder, exported now if it is not there yet (torch: only then)."""
     from edgenav.model.trained import TrainedLAM
@@ -71,14 +78,14 @@ def prepare_export(emu: EmuSpec, spec: EvalSpec) -> Path:
     if (out / "manifest.json").is_file():
         return out
     from edgenav.model.export import export_variant
-    from edgenav.profile.navigate import one_thread
+    from edgenav.profile.navigate import model_of, one_thread
 
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:
         with one_thread():
             if emu.arch == NANO:
-                lam = trained.model(spec.variant)
+                lam = model_of(spec.checkpoint, spec.variant)
                 export_variant(spec.variant, NANO, tmp, lam=lam)
             else:
                 export_variant(spec.variant, emu.arch, tmp, lora_r=trained.lora_r)
@@ -120,13 +127,13 @@ def to_arch_depth(layers: np.ndarray, lam_depth: int, arch_depth: int) -> np.nda
     return np.where(layers >= lam_depth, arch_depth, layers).astype(np.int64)
 
 
-def run_emu_unit(unit: EmuUnit, layers: np.ndarray, manifest: Path, meta: dict) -> dict:
+def run_emu_unit(unit: EmuUnit, layers: np.ndarray, meta: dict) -> dict:
     """Emulate the seed's depth trace; per-step latency/energy/FLOPs and the run's summary."""
     from orin_emu.segments import SegmentedModel
     from orin_emu.sim import run_workload
     from orin_emu.workload import WorkloadOptions
 
-    model = SegmentedModel.load(manifest)
+    model = SegmentedModel.load(prepare_export(unit.emu, unit.eval))
     depth = to_arch_depth(np.asarray(layers), meta["num_layers"], model.manifest.num_layers)
     exits = active_exits(unit.eval, tuple(meta["exit_layers"]))
     cfg = sim_config(unit.emu, unit.seed)

@@ -2,8 +2,9 @@
 
 1. Navigation: every distinct ``EvalUnit`` of every cell (a sweep's cells share units where
    their navigation is the same, e.g. the stress sweep navigates once).
-2. Pricing: the exports the cells need (cached, built here in the driver), then one
-   ``EmuUnit`` per cell, architecture and seed with that seed's depth trace in episode order.
+2. Pricing: the exports the cells need (cached, built by the workers; a worker that misses
+   one builds it), then one ``EmuUnit`` per cell, architecture and seed with that seed's
+   depth trace in episode order.
 
 ``CellResult`` holds a cell's episodes (one row per seed and episode), its steps (one row per
 step, with the latency and energy of every priced architecture) and each emulation's summary.
@@ -15,12 +16,11 @@ from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
-from tqdm import tqdm
 
 from edgenav.profile.execute import run_tasks
 from edgenav.profile.navigate import run_eval_unit
-from edgenav.profile.pricing import prepare_export, run_emu_unit
-from edgenav.profile.spec import Cell, EvalSpec
+from edgenav.profile.pricing import export_key, prepare_export, run_emu_unit
+from edgenav.profile.spec import Cell, EvalSpec, dataset_size
 
 
 @dataclass
@@ -48,20 +48,30 @@ def _navigation(spec: EvalSpec, seeds, store) -> tuple[pd.DataFrame, pd.DataFram
     return episodes, steps
 
 
+def prepare_benchmarks(cells: list[Cell], seeds) -> None:
+    """Generate the episode sets once, here, before workers would each generate them."""
+    from edgenav.env.benchmark import load_benchmark
+
+    wanted = {(c.eval.split, c.eval.family, dataset_size(c.eval.split, c.eval.episodes))
+              for c in cells}  # fmt: skip
+    for split, family, size in sorted(wanted, key=str):
+        for seed in seeds:
+            load_benchmark(split, family, seed, size)
+
+
 def run_study(cells: list[Cell], seeds, store, executor) -> list[CellResult]:
+    prepare_benchmarks(cells, seeds)
     tasks = [(u.key, run_eval_unit, (u,)) for c in cells for u in c.eval.units(seeds)]
     run_tasks(executor, tasks, store, "navigating")
     navigation = {c.eval: _navigation(c.eval, seeds, store) for c in cells}
-    exports = {}
-    for c in tqdm(cells, desc="exports", unit="cell", disable=None, leave=False):
-        for emu in c.emus:
-            exports[c.eval, emu] = prepare_export(emu, c.eval)
+    exports = [(export_key(e, c.eval), prepare_export, (e, c.eval)) for c in cells for e in c.emus]
+    run_tasks(executor, exports, store, "exporting")
     tasks = []
     for c in cells:
         steps, meta = navigation[c.eval][1], _meta(c.eval)
         for u in c.emu_units(seeds):
             layers = steps.loc[steps.seed == u.seed, "exit_layer"].to_numpy(np.int64)
-            tasks.append((u.key, run_emu_unit, (u, layers, exports[c.eval, u.emu], meta)))
+            tasks.append((u.key, run_emu_unit, (u, layers, meta)))
     run_tasks(executor, tasks, store, "emulating")
     return [_assemble(c, *navigation[c.eval], seeds, store) for c in cells]
 

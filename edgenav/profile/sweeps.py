@@ -266,7 +266,7 @@ SWEEPS.register(
         "QLoRA x DEE: fp16, only-qlora (static-qlora), only-dee, edgenav-qe.",
         "Cost: four navigation runs per seed.",
         _ablation_cells,
-        "qlora",
+        None,
         standard_figures,
         _ablation_paper,
     )
