@@ -2,7 +2,7 @@
 LocalCluster; the --json contract; one-line errors with exit status 2.
 
 The trained folder is the shipped one (``$EDGENAV_TEST_CHECKPOINT`` overrides it); the runs are
-tiny (two variants, four episodes in chunks of two, priced on the nano only) so the module
+tiny (two variants, three episodes in chunks of two, priced on the nano only) so the module
 takes a few minutes.
 """
 
@@ -23,6 +23,7 @@ from edgenav.profile.spec import NANO, EmuSpec, EvalSpec, folder_id
 from edgenav.profile.studies import Base, Study, run, standard_figures, variant_cells
 
 VARIANTS = ("fp16", "edgenav-qe")
+EPISODES = 3  # in chunks of 2: two navigation units per variant
 
 
 def _checkpoint() -> Path:
@@ -42,25 +43,27 @@ def tiny_study() -> Study:
 
 
 def tiny_base(root: Path) -> Base:
-    spec = EvalSpec("edgenav-qe", str(root), folder_id(root), "apartment", 4, chunk=2)
+    spec = EvalSpec("edgenav-qe", str(root), folder_id(root), "apartment", EPISODES, chunk=2)
     return Base(spec, EmuSpec(arch=NANO), (11,))
 
 
 def numbers(outcome) -> dict:
-    """Everything a run reports, without where it was written."""
+    """Everything a run reports, without where it was written (steps as CSV text: NaN entropies
+    of heads a step never reached compare equal)."""
     return {
         "rows": json.dumps(outcome.rows, sort_keys=True, default=str),
         "tests": json.dumps(outcome.tests, sort_keys=True),
-        "steps": [r.steps.to_dict("list") for r in outcome.results],
+        "steps": [r.steps.to_csv(index=False) for r in outcome.results],
     }
 
 
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
-    """The uninterrupted single-process run."""
+    """The uninterrupted single-process run: (folder, its numbers, its outcome)."""
     root = _checkpoint()
     out = tmp_path_factory.mktemp("profile-ref")
-    return root, numbers(run(tiny_study(), tiny_base(root), Serial(), out, resume=False))
+    outcome = run(tiny_study(), tiny_base(root), Serial(), out, resume=False)
+    return root, numbers(outcome), outcome
 
 
 SCRIPT = """
@@ -75,7 +78,7 @@ run(tiny_study(), tiny_base(Path({root!r})), Serial(), Path({out!r}), resume=Tru
 
 
 def test_killed_run_resumes_to_the_same_numbers(reference, tmp_path):
-    root, expected = reference
+    root, expected, _ = reference
     script = SCRIPT.format(tests=str(Path(__file__).parent), root=str(root), out=str(tmp_path))
     proc = subprocess.Popen([sys.executable, "-c", script], stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 600
@@ -92,13 +95,13 @@ def test_killed_run_resumes_to_the_same_numbers(reference, tmp_path):
     resumed = run(tiny_study(), tiny_base(root), Serial(), tmp_path, resume=True)
     assert numbers(resumed) == expected
     table = pd.read_parquet(resumed.store.root / "episodes.parquet")
-    assert len(table) == 4 * len(VARIANTS)
+    assert len(table) == EPISODES * len(VARIANTS)
     assert not table.duplicated(["cell", "seed", "index"]).any()
 
 
 def test_dask_local_cluster_gives_the_same_numbers(reference, tmp_path):
     distributed = pytest.importorskip("distributed")
-    root, expected = reference
+    root, expected, _ = reference
     with distributed.LocalCluster(
         n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
     ) as cluster:
@@ -110,13 +113,11 @@ def test_dask_local_cluster_gives_the_same_numbers(reference, tmp_path):
     assert numbers(outcome) == expected
 
 
-def test_json_contract_and_report(reference, tmp_path):
-    root, _ = reference
+def test_json_contract_and_report(reference):
     from edgenav.profile.options import contract
 
-    base = tiny_base(root)
-    outcome = run(tiny_study(), base, Serial(), tmp_path, resume=True)
-    obj = json.loads(contract(outcome, base))
+    root, _, outcome = reference
+    obj = json.loads(contract(outcome, tiny_base(root)))
     assert set(obj) == {
         "variants",
         "profile",
@@ -190,3 +191,29 @@ def test_sweep_registry_is_the_only_list():
     sub = next(a for a in parser._actions if a.dest == "command").choices["sweep"]
     name = next(a for a in sub._actions if a.dest == "name")
     assert tuple(name.choices) == SWEEPS.names()
+
+
+def fake_base() -> Base:
+    spec = EvalSpec("edgenav-qe", "/nowhere", "0" * 16, "apartment", 3)
+    return Base(spec, EmuSpec(), (11,))
+
+
+@pytest.mark.parametrize("name", ["tau", "exits", "scenes", "ablation", "stress", "profiles"])
+def test_each_sweep_builds_distinct_cells(name):
+    from edgenav.profile.sweeps import SWEEPS
+
+    cells = SWEEPS.get(name).cells(fake_base())
+    labels = [c.label for c in cells]
+    assert len(cells) >= 4 and len(set(labels)) == len(labels)
+    assert len({(c.eval, c.emus) for c in cells}) == len(cells)  # no two cells compute the same
+
+
+def test_pareto_front_and_depth_mapping():
+    import numpy as np
+
+    from edgenav.profile.plots import pareto_front
+    from edgenav.profile.pricing import to_arch_depth
+
+    assert pareto_front([(100, 0.8), (80, 0.8), (120, 0.9), (90, 0.7)]) == [1, 2]
+    layers = to_arch_depth(np.array([6, 12, 18, 24]), lam_depth=24, arch_depth=32)
+    assert layers.tolist() == [6, 12, 18, 32]

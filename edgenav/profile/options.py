@@ -16,7 +16,7 @@ from edgenav.profile.spec import DEFAULT_SEEDS, TARGET_ARCH, TARGET_PROFILE, Emu
 from edgenav.profile.summary import Budget
 from orin_emu.runtime import NF4_KERNELS, RUNTIMES
 
-DEFAULT_EPISODES = 50  # per seed: sized so `edgenav profile` takes < 10 min on 2 cores
+DEFAULT_EPISODES = 40  # per seed, two units a variant: `edgenav profile` in < 10 min on 2 cores
 DEFAULT_WORKERS = min(2, os.cpu_count() or 1)  # this machine's two cores
 MAX_EPISODES = 1000  # the paper's count
 ARCHS = (TARGET_ARCH, "nano")  # the export scales: weightless 7B, the trained nano

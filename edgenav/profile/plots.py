@@ -71,7 +71,9 @@ def pareto(rows: list[dict], path: Path) -> Path:
     ]
     for r, (lat, sr) in zip(rows, pts, strict=True):
         lo, hi = r["navigation"]["success_rate"]["ci95"]
-        ax[0, 0].errorbar(lat, sr, yerr=[[sr - lo], [hi - sr]], fmt="o", capsize=3)
+        ax[0, 0].errorbar(
+            lat, sr, yerr=[[max(0.0, sr - lo)], [max(0.0, hi - sr)]], fmt="o", capsize=3
+        )
         ax[0, 0].annotate(
             r["name"], (lat, sr), fontsize=7, xytext=(4, 4), textcoords="offset points"
         )

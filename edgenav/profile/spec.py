@@ -22,7 +22,7 @@ import json
 import math
 from dataclasses import asdict, dataclass, field
 
-CHUNK = 25  # episodes per unit, and its env slots (a fixed batch keeps results exact)
+CHUNK = 20  # episodes per unit, and its env slots (a fixed batch keeps results exact)
 DEFAULT_SEEDS = (11,)  # the test seed of the training issue's claims
 TARGET_ARCH = "openvla-7b"  # the paper's model
 NANO = "nano"  # the trained-size LAM that actually navigates
