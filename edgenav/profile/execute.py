@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import multiprocessing
 import sys
+import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
 
@@ -93,7 +94,8 @@ def make_executor(workers: int = 1, scheduler=None):
 
 
 def run_tasks(executor, tasks: list[Task], store, desc: str) -> None:
-    """Run the tasks the store does not hold yet; each result is saved as it arrives."""
+    """Run the tasks the store does not hold yet; each result is saved as it arrives. A line on
+    stderr says what a phase ran and how long it took (the bar shows only on a terminal)."""
     todo, seen = [], set()
     for t in tasks:
         if t[0] not in seen and not store.has(t[0]):
@@ -104,9 +106,12 @@ def run_tasks(executor, tasks: list[Task], store, desc: str) -> None:
     bar = tqdm(
         total=len(todo), desc=desc, unit="unit", file=sys.stderr, disable=None, dynamic_ncols=True
     )
+    t0 = time.perf_counter()
     try:
         for key, result in executor.run(todo):
             store.save(key, result)
             bar.update(1)
     finally:
         bar.close()
+    done = f"{bar.n}/{len(todo)} units ({len(seen) - len(todo)} already done)"
+    print(f"{desc}: {done} in {time.perf_counter() - t0:.0f} s on {executor.name}", file=sys.stderr)
