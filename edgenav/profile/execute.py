@@ -106,12 +106,13 @@ def run_tasks(executor, tasks: list[Task], store, desc: str) -> None:
     bar = tqdm(
         total=len(todo), desc=desc, unit="unit", file=sys.stderr, disable=None, dynamic_ncols=True
     )
-    t0 = time.perf_counter()
+    t0, ran = time.perf_counter(), 0
     try:
         for key, result in executor.run(todo):
             store.save(key, result)
             bar.update(1)
+            ran += 1
     finally:
         bar.close()
-    done = f"{bar.n}/{len(todo)} units ({len(seen) - len(todo)} already done)"
+    done = f"{ran} units ({len(seen) - len(todo)} already done)"
     print(f"{desc}: {done} in {time.perf_counter() - t0:.0f} s on {executor.name}", file=sys.stderr)

@@ -43,7 +43,17 @@ def git_revision() -> str:
             check=True,
         ).stdout.strip()
         dirty = subprocess.run(
-            ["git", "-C", str(REPO), "status", "--porcelain", "--", "edgenav", "orin_emu"],
+            [
+                "git",
+                "-C",
+                str(REPO),
+                "status",
+                "--porcelain",
+                "--untracked-files=no",
+                "--",
+                "edgenav",
+                "orin_emu",
+            ],
             capture_output=True,
             text=True,
             timeout=10,

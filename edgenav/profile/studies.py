@@ -123,11 +123,8 @@ HEADERS = (
 )
 
 
-def table_rows(study: Study, rows: list[dict]) -> tuple[list[str], list[list]]:
-    """Table 1's columns (plus the swept parameter): the same for console and report."""
-    headers = list(HEADERS)
-    if study.param:
-        headers.insert(1, study.param)
+def table_rows(rows: list[dict]) -> tuple[list[str], list[list]]:
+    """Table 1's columns (a sweep's row labels name its parameter): console and report."""
     out = []
     for r in rows:
         c, nav = r["cost"][r["target"]], r["navigation"]
@@ -150,10 +147,8 @@ def table_rows(study: Study, rows: list[dict]) -> tuple[list[str], list[list]]:
             _verdict(r["meets"]["memory"]),
             _verdict(r["meets"]["latency"]),
         ]
-        if study.param:
-            line.insert(1, r["params"].get(study.param))
         out.append(line)
-    return headers, out
+    return list(HEADERS), out
 
 
 def _ci(ci, digits: int) -> str:
@@ -218,7 +213,7 @@ def tests_table(tests: list[dict]) -> tuple[list[str], list[list]]:
 
 
 def console(study: Study, base: Base, outcome: Outcome) -> str:
-    lines = [headline(study, base, outcome.rows), "", text_table(*table_rows(study, outcome.rows))]
+    lines = [headline(study, base, outcome.rows), "", text_table(*table_rows(outcome.rows))]
     if outcome.tests:
         lines += [
             "",
@@ -321,7 +316,7 @@ def sections(study: Study, base: Base, outcome: Outcome) -> list:
             [
                 ("p", headline(study, base, rows)),
                 ("p", study.help + " " + study.cost),
-                ("table", *table_rows(study, rows)),
+                ("table", *table_rows(rows)),
             ],
         )
     ]

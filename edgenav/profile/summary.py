@@ -115,6 +115,7 @@ def row(res: CellResult, budget: Budget) -> dict:
         "navigation": navigation(res),
         "cost": cost,
         "target": target,
+        "device": f"{res.cell.emus[0].profile} {main['power_mode']}",
         "meets": meets,
         "episodes": len(res.episodes),
         "steps": len(res.steps),

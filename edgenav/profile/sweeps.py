@@ -80,12 +80,17 @@ def _table1_paper(rows: list[dict]) -> list:
         "why they differ",
     ]
     notes = [("p", n) for n in paper.CONSISTENCY]
+    ours = f"ours: {rows[0]['target']} on {rows[0]['device']}" if rows else ""
     nav = (
         "Navigation is this project's nano LAM in its embedded ObjectNav environment, the "
         "paper's a 7B model on Habitat/MP3D: compare SR drops between variants, not levels."
     )
     return [
-        *_paper_table(headers, out, f"{paper.PAPER_EPISODES} episodes on AGX Orin 32GB."),
+        *_paper_table(
+            headers,
+            out,
+            f"{paper.PAPER_EPISODES} episodes, OpenVLA-7B on AGX Orin 32GB MAXN; {ours}.",
+        ),
         ("p", nav),
         *notes,
     ]
