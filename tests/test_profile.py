@@ -38,7 +38,7 @@ def _checkpoint() -> Path:
 
 def tiny_study() -> Study:
     return Study(
-        "tiny", "two variants", "tiny", lambda b: variant_cells(b, VARIANTS), None, standard_figures
+        "tiny", "two variants", "tiny", lambda b: variant_cells(b, VARIANTS), standard_figures
     )
 
 

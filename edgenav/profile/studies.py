@@ -55,7 +55,6 @@ class Study:
     help: str
     cost: str  # what it runs, in words (navigation runs, emulations, training)
     cells: Callable[[Base], list[Cell]]
-    param: str | None  # the swept parameter: a table column and the plots' x axis
     figures: Callable  # (results, rows, plot_dir, base) -> [(png path, caption)]
     paper: Callable | None = None  # rows -> report blocks beside the paper's figures
     reference: str | None = REFERENCE
