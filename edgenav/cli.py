@@ -34,6 +34,8 @@ COMMANDS: dict[str, str] = {
     "export": "export",
     "train": "train",
     "eval": "eval",
+    "profile": "profile",
+    "sweep": "sweep",
 }
 
 

@@ -33,7 +33,7 @@ from edgenav.errors import EdgeNavError
 from edgenav.model.checkpoint import load_state, read_state
 from edgenav.model.lam import NavInput, NavLAM, build_lam
 from edgenav.model.policies import EntropyExit, ExitPolicy, StaticExit, make_policy
-from edgenav.model.variants import Batches, build_variant, get_variant, is_lora_key
+from edgenav.model.variants import LORA, Batches, build_variant, get_variant, is_lora_key
 from edgenav.paths import cache_root
 from edgenav.quant.checkpoint import load_quantized, save_quantized
 
@@ -72,6 +72,11 @@ class TrainedLAM:
     def tau(self) -> float:
         return float(self.meta["tau"])
 
+    @property
+    def lora_r(self) -> int:
+        """The stage-2 adapters' rank (``lora_r`` in lam.json; the paper's 64 by default)."""
+        return int(self.meta.get("lora_r", LORA["r"]))
+
     def calibration(self, batch: int = 16) -> Batches:
         """GPTQ/INT8 calibration batches (pixels, ids, map) from ``calib.npz``."""
         path = self.root / "calib.npz"
@@ -98,7 +103,7 @@ class TrainedLAM:
             lam = self._calibrated(spec)
         else:
             lam = build_variant(spec.name, self.meta["arch"], str(self.stage1),
-                                exit_layers=self.meta["exit_layers"])  # fmt: skip
+                                exit_layers=self.meta["exit_layers"], lora_r=self.lora_r)  # fmt: skip
         if spec.adapters == "lora":
             path = self.root / "stage2.safetensors"
             state = read_state(path)
