@@ -103,7 +103,8 @@ class TrainedLAM:
             lam = self._calibrated(spec)
         else:
             lam = build_variant(spec.name, self.meta["arch"], str(self.stage1),
-                                exit_layers=self.meta["exit_layers"], lora_r=self.lora_r)  # fmt: skip
+                                exit_layers=self.meta["exit_layers"],
+                                lora_r=self.lora_r)  # fmt: skip
         if spec.adapters == "lora":
             path = self.root / "stage2.safetensors"
             state = read_state(path)
