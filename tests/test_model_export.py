@@ -161,7 +161,7 @@ def test_openvla_7b_weightless_qe_memory_is_params_times_bits(tmp_path):
     decoder = next(s for s in manifest["segments"] if s["role"] == "decoder")
     assert decoder["layers"] == list(range(1, 33)) and manifest["tokens"] == {
         "vision": 256 + 4,  # OpenVLA's patches + the egomap tower's merged tokens
-        "prompt": 3,
+        "prompt": 2,  # BOS, goal
     }
     vision = onnx.load(tmp_path / "vision.onnx")
     assert {"pixels", "egomap"} <= {i.name for i in vision.graph.input}  # the map is priced

@@ -77,10 +77,13 @@ def test_inputs_shape_and_tokens(lam, batch):
     assert egomap.shape == (8, len(CHANNELS) * 2, 32, 32)
     assert -1.0 <= egomap.min() and egomap.max() <= 1.0
     assert ids.shape == (8, PROMPT_TOKENS) and lam.seq_len == 4 + 4 + PROMPT_TOKENS
-    ids = prompt_ids(torch.tensor([[5]]), torch.tensor([[-1, 0, 1, 3]]), 1024)
+    ids = prompt_ids(torch.tensor([[5]]), 1024)
     base = 1024 - NAV_TOKENS
-    history = 0 * 125 + 1 * 25 + 2 * 5 + 4  # none, STOP, FORWARD, RIGHT in base 5
-    assert ids.tolist() == [[1, base + 5, base + 6 + history]]  # BOS, sofa, the history
+    assert ids.tolist() == [[1, base + 5]]  # BOS, sofa
+    no_history = {**random_observations(lam.config, 2, seed=3), "prev_actions": None}
+    assert torch.equal(
+        lam.prepare(no_history)[1], lam.prepare(random_observations(lam.config, 2, seed=3))[1]
+    )
     goal_changes = lam.prepare(
         {**random_observations(lam.config, 1), "objectgoal": np.array([[2]])}
     )
@@ -100,8 +103,6 @@ def test_preprocessed_inputs_are_the_uint8_bytes_the_model_sees(lam):
     "change, message",
     [
         ({"objectgoal": np.array([[7]])}, "objectgoal"),
-        ({"prev_actions": np.array([[0, 1, 5, 2]])}, "prev_actions"),
-        ({"prev_actions": np.array([[0, 1]])}, "entries per step"),
         ({"rgb": np.zeros((1, 120, 160), np.uint8)}, "rgb"),
         ({"egomap": np.zeros((1, 16, 16, 14), np.uint8)}, "egomap"),
     ],

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from edgenav.env.scene import STOP
 from edgenav.model.lam import HISTORY, NavLAM
 from edgenav.model.policies import ExitPolicy, write_depth_trace
 
@@ -21,10 +22,18 @@ class LAMAgent:
     """``act_batch(obs, slots)`` is the ``runner.BatchAgent`` interface (slots = which envs the
     stacked observations come from; all of them by default). Observations that carry
     ``prev_actions`` (the runner's, the actions really executed) are used as they are;
-    otherwise the agent keeps each slot's history of its own actions."""
+    otherwise the agent keeps each slot's history of its own actions.
 
-    def __init__(self, lam: NavLAM, policy: ExitPolicy, num_envs: int = 1):
+    ``sample``: draw the action from the deciding head's softmax (seeded) instead of its argmax.
+    A deterministic reactive policy that turns in place sees the same views again and repeats
+    them: argmax students here turned LEFT, RIGHT, LEFT... for whole episodes. Sampling breaks
+    such cycles (Habitat-Web's imitation agents sample too)."""
+
+    def __init__(
+        self, lam: NavLAM, policy: ExitPolicy, num_envs: int = 1, sample: bool = True, seed=0
+    ):
         self.lam, self.policy = lam, policy
+        self.rng = np.random.default_rng(seed) if sample else None
         self.history = np.full((num_envs, HISTORY), -1, dtype=np.int64)  # -1 = no action yet
         self.exit_layers: list[int] = []
 
@@ -38,10 +47,20 @@ class LAMAgent:
         obs = dict(observations)
         obs.setdefault("prev_actions", self.history[rows])
         step = self.lam.act(obs, self.policy)
-        actions = step.action.numpy()
+        actions = step.action.numpy() if self.rng is None else self._sample(step.logits)
         self.history[rows] = np.concatenate([self.history[rows, 1:], actions[:, None]], axis=1)
         self.exit_layers += step.exit_layer.tolist()
         return actions, {"exit_layer": step.exit_layer.numpy(), "entropy": step.entropies.numpy()}
+
+    def _sample(self, logits) -> np.ndarray:
+        """Moves drawn from the head's softmax over moves; STOP, which ends the episode for
+        good, only where it is the head's first choice."""
+        probs = logits.double().softmax(-1).numpy()
+        probs[:, STOP] = 0.0
+        probs /= probs.sum(1, keepdims=True)
+        u = self.rng.random((len(probs), 1))
+        drawn = np.minimum((probs.cumsum(1) < u).sum(1), probs.shape[1] - 1)
+        return np.where(logits.argmax(-1).numpy() == STOP, STOP, drawn).astype(np.int64)
 
     def act(self, observations: dict) -> dict:
         """One env, unbatched Habitat observations (habitat's Agent protocol)."""

@@ -126,7 +126,7 @@ def evaluate(
     default 2 keeps both cores busy: one torch thread here, one env process at a time)."""
     beta, expert, num_layers = 0.0, "geodesic", None
     if agent == "lam":
-        batch_agent = LAMAgent(lam, policy, num_envs)
+        batch_agent = LAMAgent(lam, policy, num_envs, seed=seed)
         num_layers = lam.num_layers
     elif agent in ("oracle", "frontier"):
         batch_agent, beta, expert = ExpertBatchAgent(), 1.0, agent.replace("oracle", "geodesic")

@@ -32,7 +32,7 @@ from torch import nn
 
 from edgenav.errors import EdgeNavError
 from edgenav.export import ExportContext, Segment, export_segments
-from edgenav.model.lam import HISTORY, PROMPT_TOKENS, NavLAM, build_lam
+from edgenav.model.lam import PROMPT_TOKENS, NavLAM, build_lam
 from edgenav.model.variants import (
     DECODER_LINEARS,
     LORA,
@@ -207,7 +207,7 @@ def _with_lam_details(manifest: Manifest, lam: NavLAM, spec, merge: bool) -> Man
         "inputs": {
             "frame": "RGB-D/RGB resized to the ViT input",
             "egomap": "egocentric map (explored/obstacle/visited/colour/height, two scales)",
-            "prompt": f"BOS, goal, one token for the {HISTORY} previous actions",
+            "prompt": "BOS, goal",
         },  # fmt: skip
         "actions": ["STOP", "FORWARD", "LEFT", "RIGHT"],
         "total_params": sum(s.params * s.copies for s in segments),

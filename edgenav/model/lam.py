@@ -12,14 +12,14 @@ Inputs per step (Habitat observation keys, batched: a vectorised env stacks them
   gps and compass), the LAM's memory. It has its own small ViT tower (``MAP_TOWER``) whose
   pooled tokens follow the frame's: a multi-room search needs to know where it has been and
   what it has seen, which neither the current frame nor a few past actions tell.
-- ``prev_actions`` int64 [B, HISTORY]: the last four actions, oldest first, -1 = none yet
-  (episode start). Four actions cover a 120 deg turn sequence, enough to tell "I am scanning"
-  from "I am walking" and to break LEFT/RIGHT oscillation. They are ONE token: the 5^4 = 625
-  histories each have an id, so the prompt costs 3 tokens, not 6 (the decoder's cost is
-  linear in the sequence, and a 14-token step would be 43% prompt).
-Prompt tokens sit at the top of the vocabulary (as OpenVLA's action tokens do): BOS, goal,
-history. The sequence is [frame tokens; map tokens; BOS, goal, history], one KV-free pass per
-step.
+- No action history. An earlier prompt carried the last four actions as one token; the student
+  learned to repeat its previous action (the copycat shortcut of behaviour cloning: the expert's
+  next action equals its last most of the time). Measured on DAgger states: dropping the history
+  changed 60% of its actions and its accuracy fell 0.61 -> 0.38, dropping the map only
+  0.61 -> 0.59, and in closed loop it walked into walls for hundreds of steps (val SR 0.025).
+  The map's visited trail is the memory instead.
+Prompt tokens sit at the top of the vocabulary (as OpenVLA's action tokens do): BOS, goal. The
+sequence is [frame tokens; map tokens; BOS, goal], one KV-free pass per step.
 
 Output: logits over (STOP, FORWARD, LEFT, RIGHT) from an exit head after any of ``exit_layers``
 or from the final head (backbone final norm + the same 2-layer MLP). The 32k-vocabulary lm_head
@@ -46,11 +46,10 @@ from edgenav.model.exits import DEFAULT_EXIT_LAYERS, ActionHead, check_exit_laye
 from edgenav.model.policies import DecisionLog, ExitPolicy, PolicyStep
 
 NUM_CATEGORIES = 6  # HM3D ObjectNav: chair, bed, plant, toilet, tv_monitor, sofa
-HISTORY = 4
-HISTORY_IDS = 5**HISTORY  # each past action is STOP/FORWARD/LEFT/RIGHT or "none yet"
-PROMPT_TOKENS = 3  # BOS, goal, history
+HISTORY = 4  # the executed actions an agent keeps (observation ``prev_actions``); not a model input
+PROMPT_TOKENS = 2  # BOS, goal
 BOS = 1  # Llama's BOS id
-NAV_TOKENS = NUM_CATEGORIES + HISTORY_IDS  # goal ids, then one id per action history
+NAV_TOKENS = NUM_CATEGORIES  # goal ids at the top of the vocabulary
 EGOMAP = EgoMapConfig()  # the map the LAM is built for (the env's default map)
 # Small at every scale: the map is a coarse, low-entropy image. 4 x 4-cell patches, merged 4 x 4
 # into 4 tokens (Qwen2-VL's concat merger): with 8-cell patches pooled 2 x 2 the agent sat on the
@@ -72,32 +71,13 @@ def lam_config(cfg: VLAConfig) -> VLAConfig:
     return dataclasses.replace(cfg, map_vision=MAP_TOWER, map_projector=proj)
 
 
-def prompt_ids(objectgoal: Tensor, prev_actions: Tensor, vocab_size: int) -> Tensor:
-    """[B, PROMPT_TOKENS] token ids: BOS, goal token, history token (top of the vocabulary)."""
+def prompt_ids(objectgoal: Tensor, vocab_size: int) -> Tensor:
+    """[B, PROMPT_TOKENS] token ids: BOS, goal token (top of the vocabulary)."""
     goal = objectgoal.reshape(-1).long()
-    hist = prev_actions.reshape(goal.shape[0], -1).long()
-    if hist.shape[1] != HISTORY:
-        raise EdgeNavError(f"prev_actions has {hist.shape[1]} entries per step, need {HISTORY}")
     if ((goal < 0) | (goal >= NUM_CATEGORIES)).any():
         raise EdgeNavError(f"objectgoal {goal.tolist()} outside 0..{NUM_CATEGORIES - 1}")
-    if ((hist < -1) | (hist > 3)).any():
-        raise EdgeNavError(f"prev_actions {hist.tolist()} outside -1..3")
-    base = vocab_size - NAV_TOKENS
-    digits = hist + 1  # 0 = "no action yet", 1..4 = STOP..RIGHT
-    history = (digits * 5 ** torch.arange(HISTORY - 1, -1, -1)).sum(1)  # oldest most significant
     bos = torch.full_like(goal, BOS)
-    return torch.stack([bos, base + goal, base + NUM_CATEGORIES + history], 1)
-
-
-def mirror_history_ids(ids: Tensor, vocab_size: int) -> Tensor:
-    """Prompt ids of the left-right mirrored episode: LEFT and RIGHT swap in the history."""
-    base = vocab_size - NAV_TOKENS + NUM_CATEGORIES
-    code = ids[:, 2] - base
-    digits = torch.stack([(code // 5**p) % 5 for p in range(HISTORY - 1, -1, -1)], 1)
-    swapped = torch.where(digits == 3, 4, torch.where(digits == 4, 3, digits))  # LEFT <-> RIGHT
-    out = ids.clone()
-    out[:, 2] = base + (swapped * 5 ** torch.arange(HISTORY - 1, -1, -1)).sum(1)
-    return out
+    return torch.stack([bos, vocab_size - NAV_TOKENS + goal], 1)
 
 
 def frame_uint8(rgb: Tensor, depth: Tensor, image_size: int, channels: int) -> Tensor:
@@ -166,7 +146,7 @@ class NavLAM(PrismaticVLA):
 
     def preprocess(self, obs: Mapping) -> NavInput:
         """Habitat observations (batched, numpy or torch) -> the uint8 step inputs."""
-        keys = ("rgb", "depth", "egomap", "objectgoal", "prev_actions")
+        keys = ("rgb", "depth", "egomap", "objectgoal")
         missing = [k for k in keys if k not in obs]
         if missing:
             raise EdgeNavError(f"observation lacks {missing} (keys: {sorted(obs)})")
@@ -179,11 +159,7 @@ class NavLAM(PrismaticVLA):
             raise EdgeNavError(f"rgb {list(rgb.shape)} / depth {list(depth.shape)}: need BxHxWx3/1")
         vision = self.config.vision[0]
         frame = frame_uint8(rgb, depth, vision.image_size, vision.num_channels)
-        ids = prompt_ids(
-            _as_batch(obs["objectgoal"], torch.int64),
-            _as_batch(obs["prev_actions"], torch.int64),
-            self.config.text.vocab_size,
-        )
+        ids = prompt_ids(_as_batch(obs["objectgoal"], torch.int64), self.config.text.vocab_size)
         egomap = _as_batch(obs["egomap"], torch.uint8)
         m = self.config.map_vision
         if egomap.shape[1:] != (m.image_size, m.image_size, m.num_channels):

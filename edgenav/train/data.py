@@ -23,7 +23,7 @@ from edgenav.env.gym_env import EnvConfig
 from edgenav.env.runner import run_episodes
 from edgenav.errors import EdgeNavError
 from edgenav.model.agent import LAMAgent
-from edgenav.model.lam import NavInput, NavLAM, mirror_history_ids
+from edgenav.model.lam import NavInput, NavLAM
 from edgenav.model.policies import make_policy
 from orin_emu.atomic import atomic_path
 
@@ -56,9 +56,9 @@ class ImitationBuffer:
             return self
         return ImitationBuffer(*(np.concatenate([getattr(p, f) for p in parts]) for f in FIELDS))
 
-    def batch(self, rows: np.ndarray, flip: np.ndarray | None = None, vocab: int = 0):
+    def batch(self, rows: np.ndarray, flip: np.ndarray | None = None):
         """(inputs, labels) of ``rows``; rows where ``flip`` is True are mirrored left-right
-        (frame and map columns reversed, LEFT and RIGHT swapped in labels and history): the
+        (frame and map columns reversed, LEFT and RIGHT swapped in the labels): the
         world and the task are symmetric, so this doubles the data for free."""
         frame, egomap = self.frame[rows], self.egomap[rows]
         ids, label = torch.from_numpy(self.ids[rows]), torch.from_numpy(self.label[rows])
@@ -66,7 +66,6 @@ class ImitationBuffer:
             frame[flip] = frame[flip][:, :, ::-1]  # fancy indexing made copies: safe to edit
             egomap[flip] = egomap[flip][:, :, ::-1]
             f = torch.from_numpy(flip)
-            ids[f] = mirror_history_ids(ids[f], vocab)
             label = torch.where(f & (label >= 2), 5 - label, label)  # LEFT 2 <-> RIGHT 3
         return NavInput(torch.from_numpy(frame), torch.from_numpy(egomap), ids), label
 
@@ -131,7 +130,8 @@ def collect(
     from edgenav.model.evaluate import torch_threads
 
     recorder = _Recorder(lam, round_)
-    agent = _ExpertOnly() if beta >= 1.0 else LAMAgent(lam.eval(), make_policy("none"), num_envs)
+    learner = LAMAgent(lam.eval(), make_policy("none"), num_envs, seed=seed) if beta < 1 else None
+    agent = learner or _ExpertOnly()
     with torch.no_grad(), torch_threads(1 if workers else torch.get_num_threads()):
         records = run_episodes(dataset, episodes, agent, num_envs, env_config, label=recorder,
                                beta=beta, seed=seed, workers=workers,

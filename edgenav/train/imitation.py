@@ -114,7 +114,7 @@ def train_steps(
                      disable=None, leave=False):  # fmt: skip
         rows = rng.integers(0, len(buffer), cfg.batch)
         flip = rng.random(cfg.batch) < 0.5 if cfg.mirror else None
-        inp, y = buffer.batch(rows, flip, lam.config.text.vocab_size)
+        inp, y = buffer.batch(rows, flip)
         w = torch.where(torch.from_numpy(buffer.inflection[rows]), cfg.inflection, 1.0)
         logits = lam(*inp.tensors())
         loss = multi_exit_loss(logits[:, -1], list(logits[:, :-1].unbind(1)), y, alphas, w)
