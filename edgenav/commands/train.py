@@ -24,7 +24,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, required=True, help="trained LAM folder to write")
     p.add_argument("--work", type=Path, default=None, help="intermediate state (OUT/work)")
     p.add_argument("--resume", action="store_true", help="continue from the work folder")
-    p.add_argument("--expert", choices=("frontier", "geodesic"), default="frontier",
+    from edgenav.env.gym_env import EXPERTS
+
+    p.add_argument("--expert", choices=list(EXPERTS), default="frontier",
                    help="the expert imitated (default: %(default)s)")  # fmt: skip
     p.add_argument("--family", default=None, help="scene family (default: apartment)")
     p.add_argument("--tiny", action="store_true",

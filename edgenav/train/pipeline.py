@@ -68,6 +68,11 @@ class TrainPlan:
             raise EdgeNavError(f"--seed {self.seed}: must be >= 0")
 
 
+def _trained(key: str) -> bool:
+    """A stage-2 state key that training changed: LoRA adapters and the exit / final heads."""
+    return is_lora_key(key) or key.startswith(("exits.", "final_head."))
+
+
 class Pipeline:
     def __init__(self, plan: TrainPlan, out_dir: Path, work_dir: Path, resume: bool = False):
         self.plan, self.out, self.work = plan, Path(out_dir), Path(work_dir)
@@ -216,8 +221,9 @@ class Pipeline:
         """NF4 + LoRA from stage 1; adapters and heads trained with the same loss."""
         qlora = build_variant("static-qlora", self.plan.arch, str(stage1)).train()
         done = self.work / "stage2.pt"
-        if done.is_file():
-            qlora.load_state_dict(self._load_state(done.name)["model"])
+        if done.is_file():  # the trained part; the NF4 base is re-derived from stage 1 above
+            state = self._load_state(done.name)["model"]
+            qlora.load_state_dict({k: v for k, v in state.items() if _trained(k)}, strict=False)
         else:
             first = sum(self.plan.steps)
             self._fit(qlora, buffer, self.plan.stage2_steps, first, "stage2", 0, done.name)
@@ -232,9 +238,7 @@ class Pipeline:
 
     def _write_stage2(self, qlora: NavLAM) -> None:
         """Adapters + heads only: the NF4 base is re-derived from stage 1 at load."""
-        heads = ("exits.", "final_head.")
-        keep = {k: v for k, v in qlora.state_dict().items()
-                if is_lora_key(k) or k.startswith(heads)}  # fmt: skip
+        keep = {k: v for k, v in qlora.state_dict().items() if _trained(k)}
         from safetensors.torch import save_file
 
         with atomic_path(self.work / "stage2.safetensors") as tmp:
