@@ -71,6 +71,10 @@ def killed_export(out: Path, after_writes: int | None = None, delay: float = 0.0
     pid = os.fork()
     if pid == 0:  # the child: never returns into pytest
         try:
+            import torch
+
+            # a forked child must not enter the parent's OpenMP pool: it can hang there forever
+            torch.set_num_threads(1)
             replace, landed = os.replace, []
 
             def dying_replace(src, dst):
@@ -86,7 +90,13 @@ def killed_export(out: Path, after_writes: int | None = None, delay: float = 0.0
     if after_writes is None:
         time.sleep(delay)
         os.kill(pid, signal.SIGKILL)
-    os.waitpid(pid, 0)
+    deadline = time.monotonic() + 300
+    while os.waitpid(pid, os.WNOHANG) == (0, 0):
+        if time.monotonic() > deadline:
+            os.kill(pid, signal.SIGKILL)
+            os.waitpid(pid, 0)
+            pytest.fail(f"the export child (after {after_writes} writes) hung for 300 s")
+        time.sleep(0.05)
 
 
 def test_kill_anywhere_then_rerun_gives_the_same_bytes(reference, tmp_path):

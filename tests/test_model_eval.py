@@ -36,6 +36,7 @@ def test_json_contract_with_intervals_and_the_exit_breakdown(capsys, tmp_path):
 def test_same_arguments_same_numbers_and_same_episodes_for_every_variant(capsys, tmp_path):
     a = run_json(capsys, "--variant", "fp16", "--out", str(tmp_path / "a"))
     b = run_json(capsys, "--variant", "fp16")
+    assert a.pop("steps_per_s") > 0 and b.pop("steps_per_s") > 0  # a timing, not a result
     assert a == b
     run_json(capsys, "--variant", "gptq-4bit", "--out", str(tmp_path / "g"))
     ids = [(tmp_path / d / "episodes.csv").read_text().splitlines()[1:] for d in ("a", "g")]
@@ -62,7 +63,11 @@ def test_floor_and_ceiling_through_the_same_code(capsys):
     ],
 )
 def test_bad_input_is_one_line_and_exit_2(capsys, args, message):
-    assert main(["eval", *SMALL, *args]) == 2
+    try:
+        code = main(["eval", *SMALL, *args])
+    except SystemExit as stop:  # argparse's own errors exit from the parser
+        code = stop.code
+    assert code == 2
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1
 

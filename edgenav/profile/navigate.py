@@ -90,6 +90,7 @@ def run_eval_unit(unit: EvalUnit) -> dict[str, pd.DataFrame]:
             policy=policy,
             num_envs=spec.chunk,
             seed=unit.seed,
+            workers=0,  # a unit is one process: the pool or cluster is the parallelism
             desc=spec.variant,
         )
     return tables(result.records, unit.seed, start, lam.num_layers)

@@ -148,8 +148,8 @@ def run_emu_unit(unit: EmuUnit, layers: np.ndarray, meta: dict) -> dict:
     steps = pd.DataFrame(
         {
             "latency_ms": result.latency_s * 1e3,
-            "energy_mj": result.energy_j * 1e3,
-            "gflops": result.flops / 1e9,
+            "energy_mj": result.metrics.energy.values * 1e3,
+            "gflops": result.metrics.flops.values / 1e9,
         }
     )
     summary = {
@@ -176,7 +176,8 @@ def compute_floor(cfg, spec: EvalSpec, result) -> dict:
     mode = cfg.mode
     dtype = "int8" if get_format(get_variant(spec.variant).weights).int8_activations else "fp16"
     peak = cfg.profile.flops_per_sm_per_clock[dtype] * mode.sm_online * mode.gpu_max_mhz * 1e6
-    flops_full, flops_mean = float(result.flops.max()), float(result.flops.mean())
+    flops = result.metrics.flops.values
+    flops_full, flops_mean = float(flops.max()), float(flops.mean())
     weights = float(result.memory.weights_bytes)
     out = {
         "math": dtype,

@@ -70,7 +70,7 @@ SCRIPT = """
 import sys
 from pathlib import Path
 sys.path.insert(0, {tests!r})
-from test_profile import tiny_base, tiny_study
+from test_main_job import tiny_base, tiny_study
 from edgenav.profile.execute import Serial
 from edgenav.profile.studies import run
 run(tiny_study(), tiny_base(Path({root!r})), Serial(), Path({out!r}), resume=True)
