@@ -27,13 +27,10 @@ EPISODES = 3  # in chunks of 2: two navigation units per variant
 
 
 def _checkpoint() -> Path:
-    from edgenav.errors import EdgeNavError
     from edgenav.model.trained import TrainedLAM
 
-    try:
-        return TrainedLAM.open(os.environ.get("EDGENAV_TEST_CHECKPOINT") or None).root
-    except EdgeNavError as err:
-        pytest.skip(f"no trained LAM folder: {err}")
+    # the shipped folder is part of the repository: its absence is a failure, not a skip
+    return TrainedLAM.open(os.environ.get("EDGENAV_TEST_CHECKPOINT") or None).root
 
 
 def tiny_study() -> Study:
@@ -100,7 +97,8 @@ def test_killed_run_resumes_to_the_same_numbers(reference, tmp_path):
 
 
 def test_dask_local_cluster_gives_the_same_numbers(reference, tmp_path):
-    distributed = pytest.importorskip("distributed")
+    import distributed  # a declared dependency (dask[distributed]): missing is a failure
+
     root, expected, _ = reference
     with distributed.LocalCluster(
         n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
