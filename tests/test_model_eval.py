@@ -50,6 +50,18 @@ def test_floor_and_ceiling_through_the_same_code(capsys):
     assert "exit_ratio" not in oracle and oracle["variant"] == "oracle"
 
 
+def test_a_registered_agent_kind_is_a_cli_choice(capsys):
+    from edgenav.model.evaluate import AGENT_KINDS, AgentKind, RandomBatchAgent
+
+    kind = AgentKind("other-random", "a second floor", lambda *a: RandomBatchAgent(a[3] + 1))
+    AGENT_KINDS.register(kind)
+    try:
+        out = run_json(capsys, "--agent", "other-random")
+    finally:
+        AGENT_KINDS.unregister(kind.name)
+    assert out["variant"] == "other-random" and "exit_ratio" not in out
+
+
 @pytest.mark.parametrize(
     "args, message",
     [

@@ -16,10 +16,9 @@ import argparse
 import json
 from pathlib import Path
 
-AGENTS = ("lam", "oracle", "frontier", "random")
-
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from edgenav.model.evaluate import AGENT_KINDS
     from edgenav.model.variants import VARIANTS
 
     p = sub.add_parser("eval", help="evaluate a trained variant on ObjectNav episodes",
@@ -28,9 +27,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                        epilog=__doc__.split("\n\n", 1)[1])  # fmt: skip
     p.add_argument("--variant", choices=list(VARIANTS), default="edgenav-qe",
                    help="which of the seven variants (default: %(default)s)")  # fmt: skip
-    p.add_argument("--agent", choices=AGENTS, default="lam",
-                   help="lam (the variant), oracle (greedy geodesic expert: the ceiling), "
-                   "frontier (the non-privileged expert), random (the floor)")  # fmt: skip
+    p.add_argument("--agent", choices=AGENT_KINDS.names(), default="lam",
+                   help="; ".join(f"{k.name}: {k.help}" for k in AGENT_KINDS))  # fmt: skip
     p.add_argument("--episodes", type=int, default=100, help="episodes (default: %(default)s)")
     p.add_argument("--split", choices=("train", "val", "test"), default="test")
     p.add_argument("--seed", type=int, default=11, help="benchmark seed (default: %(default)s)")
@@ -49,7 +47,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from edgenav.env.benchmark import DEFAULT_FAMILY, load_benchmark
     from edgenav.errors import EdgeNavError
-    from edgenav.model.evaluate import choose_episodes, evaluate, exit_breakdown, write_outputs
+    from edgenav.model.evaluate import (
+        AGENT_KINDS,
+        choose_episodes,
+        evaluate,
+        exit_breakdown,
+        write_outputs,
+    )
     from edgenav.model.trained import TrainedLAM
 
     if args.num_envs < 1:
@@ -60,11 +64,11 @@ def run(args: argparse.Namespace) -> int:
     dataset = load_benchmark(args.split, family, args.seed)
     episodes = choose_episodes(dataset, args.episodes, args.seed)
     lam = policy = None
-    if args.agent == "lam":
+    if AGENT_KINDS.get(args.agent).needs_model:
         trained = TrainedLAM.open(args.checkpoint)
         policy = trained.policy(args.variant, args.tau)
         lam = trained.model(args.variant)
-    name = args.variant if args.agent == "lam" else args.agent
+    name = args.variant if lam is not None else args.agent
     result = evaluate(args.agent, episodes, dataset, lam=lam, policy=policy,
                       num_envs=args.num_envs, seed=args.seed, workers=args.workers,
                       desc=name)  # fmt: skip

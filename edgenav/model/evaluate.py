@@ -12,7 +12,7 @@ from __future__ import annotations
 import csv
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,6 +30,7 @@ from edgenav.errors import EdgeNavError
 from edgenav.model.agent import LAMAgent
 from edgenav.stats import bootstrap, wilson
 from orin_emu.atomic import atomic_write
+from orin_emu.registry import Registry
 
 NEAR_GOAL_M = 1.5  # "near the goal": within 1.5 m geodesic of a view point (success is 0.1 m)
 NEAR_OBSTACLE_M = 0.25  # clearance to the navigable edge below which a step is "near obstacles"
@@ -102,6 +103,47 @@ def choose_episodes(dataset: EpisodeDataset, n: int, seed: int) -> list[Episode]
     return [dataset.episodes[i] for i in order[:n]]
 
 
+@dataclass(frozen=True)
+class AgentKind:
+    """Who acts in an evaluation: the batch agent built for it, and the share ``beta`` of the
+    env expert's actions the runner executes instead (1: the expert drives, through the same
+    runner, so ceilings and floors are measured exactly like the model)."""
+
+    name: str
+    help: str
+    make: Callable[..., object]  # (lam, policy, num_envs, seed) -> runner.BatchAgent
+    beta: float = 0.0
+    expert: str = "geodesic"  # the env's expert (env.gym_env.EXPERTS)
+    needs_model: bool = False
+
+
+AGENT_KINDS: Registry[AgentKind] = Registry("agent")
+for _kind in (
+    AgentKind(
+        "lam",
+        "the LAM variant",
+        lambda lam, policy, n, seed: LAMAgent(lam, policy, n, seed=seed),
+        needs_model=True,
+    ),
+    AgentKind(
+        "oracle", "greedy geodesic expert: the ceiling", lambda *_: ExpertBatchAgent(), beta=1.0
+    ),
+    AgentKind(
+        "frontier",
+        "the non-privileged expert the LAM imitates",
+        lambda *_: ExpertBatchAgent(),
+        beta=1.0,
+        expert="frontier",
+    ),
+    AgentKind(
+        "random",
+        "uniform over the four actions: the floor",
+        lambda lam, policy, n, seed: RandomBatchAgent(seed),
+    ),
+):
+    AGENT_KINDS.register(_kind)
+
+
 def env_config(expert: str = "geodesic") -> EnvConfig:
     """The env every LAM runs in: Habitat's sensors + the egocentric map."""
     return EnvConfig(egomap=EgoMapConfig(), expert=expert)
@@ -119,25 +161,19 @@ def evaluate(
     workers: int = 2,
     desc: str | None = None,
 ) -> EvalResult:
-    """``agent``: "lam" (needs ``lam`` and ``policy``), "oracle" (greedy geodesic expert),
-    "frontier" (the non-privileged expert) or "random".
+    """``agent``: an ``AGENT_KINDS`` name ("lam" needs ``lam`` and ``policy``).
 
     ``workers`` env processes step one group of slots while the model acts for another (the
     default 2 keeps both cores busy: one torch thread here, one env process at a time)."""
-    beta, expert, num_layers = 0.0, "geodesic", None
-    if agent == "lam":
-        batch_agent = LAMAgent(lam, policy, num_envs, seed=seed)
-        num_layers = lam.num_layers
-    elif agent in ("oracle", "frontier"):
-        batch_agent, beta, expert = ExpertBatchAgent(), 1.0, agent.replace("oracle", "geodesic")
-    elif agent == "random":
-        batch_agent = RandomBatchAgent(seed)
-    else:
-        raise EdgeNavError(f"unknown agent {agent!r}; valid: lam, oracle, frontier, random")
+    kind = AGENT_KINDS.get(agent)
+    if kind.needs_model and (lam is None or policy is None):
+        raise EdgeNavError(f"agent {agent!r} needs a model and an exit policy")
+    batch_agent = kind.make(lam, policy, num_envs, seed)
+    num_layers = lam.num_layers if kind.needs_model else None
     t0 = time.perf_counter()
     with torch.no_grad(), torch_threads(1 if workers else torch.get_num_threads()):
-        records = run_episodes(dataset, episodes, batch_agent, num_envs, env_config(expert),
-                               beta=beta, seed=seed, workers=workers,
+        records = run_episodes(dataset, episodes, batch_agent, num_envs, env_config(kind.expert),
+                               beta=kind.beta, seed=seed, workers=workers,
                                desc=desc or agent)  # fmt: skip
     return EvalResult(agent, records, num_layers, time.perf_counter() - t0)
 

@@ -33,13 +33,12 @@ from edgenav.errors import EdgeNavError
 from edgenav.model.checkpoint import load_state, read_state
 from edgenav.model.lam import NavInput, NavLAM, build_lam
 from edgenav.model.policies import EntropyExit, ExitPolicy, StaticExit, make_policy
-from edgenav.model.variants import LORA, Batches, build_variant, get_variant, is_lora_key
+from edgenav.model.variants import LORA, WEIGHTS, Batches, build_variant, get_variant, is_lora_key
 from edgenav.paths import cache_root
 from edgenav.quant.checkpoint import load_quantized, save_quantized
 
 SHIPPED = Path(__file__).resolve().parents[1] / "data" / "lam"
 FILES = ("lam.json", "stage1.safetensors", "stage2.safetensors", "calib.npz")
-CALIBRATED = ("gptq4", "w8a8")  # weight formats calibrated on data (cached after the first build)
 _ROOT = Path(__file__).resolve().parents[1]
 QUANT_CODE = tuple(_ROOT / p for p in ("quant/gptq.py", "quant/int8.py", "model/variants.py"))
 
@@ -99,7 +98,7 @@ class TrainedLAM:
         ``$EDGENAV_CACHE/trained`` keyed by the checkpoint, the calibration inputs and the
         quantization code; a damaged cache file is rebuilt."""
         spec = get_variant(variant)
-        if spec.weights in CALIBRATED:
+        if WEIGHTS.get(spec.weights).calibrated:
             lam = self._calibrated(spec)
         else:
             lam = build_variant(spec.name, self.meta["arch"], str(self.stage1),

@@ -21,7 +21,7 @@ STATIC_BUDGET = 0.6  # DeeR-VLA compute budget: mean decoder layers per step / d
 @dataclass(frozen=True)
 class Variant:
     name: str
-    weights: str  # key of variants.WEIGHTS: how decoder linears are stored (a format name)
+    weights: str  # a variants.WEIGHTS entry: how decoder linears are stored
     adapters: str  # "full" (every weight trained), "lora" (frozen base + LoRA), "none"
     exits: str  # exit policy name
 

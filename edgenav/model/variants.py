@@ -19,6 +19,7 @@ values held in float32 (CPU kernels are float32), so torch and onnxruntime agree
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor
@@ -39,6 +40,7 @@ from edgenav.model.variant_table import (  # the torch-free table, re-exported h
 )
 from edgenav.quant import add_lora, gptq_quantize_model, quantize_model_nf4
 from edgenav.quant.int8 import calibrate, quantize_model_int8
+from orin_emu.registry import Registry
 
 __all__ = [
     "DECODER_LINEARS",
@@ -48,6 +50,7 @@ __all__ = [
     "VARIANTS",
     "Variant",
     "WEIGHTS",
+    "WeightFormat",
     "build_variant",
     "calibration_batches",
     "get_variant",
@@ -108,13 +111,25 @@ def _w8a8(lam: NavLAM, calib: Batches) -> NavLAM:
     return quantize_model_int8(lam, scales, targets=DECODER_LINEARS)
 
 
-WEIGHTS: dict[str, Callable[[NavLAM, Batches], NavLAM]] = {
-    "fp16": _fp16,
-    "nf4": _nf4,
-    "gptq4": _gptq4,
-    "w8a8": _w8a8,
-}
-NEEDS_CALIBRATION = ("gptq4", "w8a8")
+@dataclass(frozen=True)
+class WeightFormat:
+    """How decoder linears are stored: the function that converts a float LAM to the format,
+    and whether it needs calibration data (GPTQ's Hessians, INT8's activation scales: such
+    models take tens of seconds to build, so ``TrainedLAM`` caches them)."""
+
+    name: str
+    quantize: Callable[[NavLAM, Batches], NavLAM]
+    calibrated: bool = False
+
+
+WEIGHTS: Registry[WeightFormat] = Registry("weight format")
+for _format in (
+    WeightFormat("fp16", _fp16),
+    WeightFormat("nf4", _nf4),
+    WeightFormat("gptq4", _gptq4, calibrated=True),
+    WeightFormat("w8a8", _w8a8, calibrated=True),
+):
+    WEIGHTS.register(_format)
 
 
 def build_variant(
@@ -137,9 +152,10 @@ def build_variant(
     base, adapters = _split_checkpoint(checkpoint)
     if base is not None:
         load_state(lam, base, checkpoint)
-    if variant.weights in NEEDS_CALIBRATION and calib is None:
+    weights = WEIGHTS.get(variant.weights)
+    if weights.calibrated and calib is None:
         calib = calibration_batches(lam, seed=seed)
-    lam = WEIGHTS[variant.weights](lam, calib or [])
+    lam = weights.quantize(lam, calib or [])
     if variant.adapters == "lora":
         add_lora(lam, r=lora_r, alpha=LORA["alpha"], targets=LORA["targets"])
     if adapters:

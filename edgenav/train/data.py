@@ -103,16 +103,6 @@ class _Recorder:
         return ImitationBuffer.empty().extend(self.parts)
 
 
-class _ExpertOnly:
-    """Round 0 (beta = 1): every executed action is the expert's, so the learner is not run."""
-
-    def reset(self, slots=None) -> None:
-        pass
-
-    def act_batch(self, obs, slots=None):
-        return np.zeros(len(obs["objectgoal"]), np.int64), {}
-
-
 def collect(
     lam: NavLAM,
     dataset: EpisodeDataset,
@@ -127,11 +117,11 @@ def collect(
     """One DAgger round's data: (labelled states, episode records of the mixture policy).
 
     Envs (and the expert) step in ``workers`` processes while the learner acts here."""
-    from edgenav.model.evaluate import torch_threads
+    from edgenav.model.evaluate import ExpertBatchAgent, torch_threads
 
     recorder = _Recorder(lam, round_)
     learner = LAMAgent(lam.eval(), make_policy("none"), num_envs, seed=seed) if beta < 1 else None
-    agent = learner or _ExpertOnly()
+    agent = learner or ExpertBatchAgent()  # beta = 1: the learner is not run
     with torch.no_grad(), torch_threads(1 if workers else torch.get_num_threads()):
         records = run_episodes(dataset, episodes, agent, num_envs, env_config, label=recorder,
                                beta=beta, seed=seed, workers=workers,
