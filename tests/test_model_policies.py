@@ -98,6 +98,9 @@ def test_calibrate_static_meets_budget():
         assert depth > budget - 4.0  # the search uses most of the budget
     with pytest.raises(EdgeNavError, match="budget"):
         calibrate_static(heads, LAYERS, DEPTH, budget_layers=6.0)
+    shallow = calibrate_static(heads, LAYERS, DEPTH, budget_layers=6.0, nearest=True)
+    depth = run_offline(shallow, heads, LAYERS, DEPTH).exit_layer.float().mean()
+    assert LAYERS[1] <= depth < 14.0  # never before the first decision point
 
 
 def test_target_fractions_geometric():

@@ -199,12 +199,17 @@ def calibrate_static(
     num_layers: int,
     budget_layers: float,
     ratios: Sequence[float] = tuple(np.geomspace(0.05, 20.0, 121)),
+    nearest: bool = False,
 ) -> StaticExit:
     """The thresholds whose mean depth on ``head_logits`` is the largest within the budget.
 
     Compute is counted in decoder layers run per step (exit heads are ~0.1% of a layer at 7B).
+    DeeR-VLA cannot leave before its first decision point (the second head, compared with the
+    first), so small budgets can be out of reach: an error, or with ``nearest`` the shallowest
+    thresholds there are.
     """
     best: tuple[float, StaticExit] | None = None
+    shallowest: tuple[float, StaticExit] | None = None
     for ratio in ratios:
         policy = StaticExit(
             static_thresholds(head_logits, target_fractions(ratio, len(exit_layers)))
@@ -212,9 +217,11 @@ def calibrate_static(
         depth = run_offline(policy, head_logits, exit_layers, num_layers).exit_layer.float().mean()
         if depth <= budget_layers and (best is None or depth > best[0]):
             best = (float(depth), policy)
-    if best is None:
+        if shallowest is None or depth < shallowest[0]:
+            shallowest = (float(depth), policy)
+    if best is None and not nearest:
         raise EdgeNavError(f"no static thresholds meet a budget of {budget_layers} layers/step")
-    return best[1]
+    return (best or shallowest)[1]
 
 
 def write_depth_trace(path: str | Path, exit_layers: Sequence[int] | torch.Tensor) -> Path:

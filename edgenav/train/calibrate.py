@@ -35,7 +35,7 @@ from edgenav.model.exits import MAX_ENTROPY
 from edgenav.model.lam import NavLAM
 from edgenav.model.policies import EntropyExit, StaticExit, calibrate_static, make_policy
 
-TAU_GRID = (0.1, 0.25, 0.4, 0.55, 0.7, 0.85, 1.0, 1.15)  # nats, within (0, ln 4]
+TAU_GRID = (0.1, 0.25, 0.4, 0.6, 0.8, 1.0)  # nats, within (0, ln 4]
 F_BETA = 2.0
 
 
@@ -87,8 +87,13 @@ def sweep_tau(
         kept = min(1.0, p.success_rate / full.success_rate) if full.success_rate > 0 else 0.0
         points.append(TauPoint(**{**vars(p), "saved": saved, "kept": kept,
                                   "score": f_beta(saved, kept)}))  # fmt: skip
-    best = max(points[1:], key=lambda p: (round(p.score, 9), -p.tau))
-    return float(best.tau), points
+    return choose_tau(points), points
+
+
+def choose_tau(points: Sequence[TauPoint]) -> float:
+    """The highest F_beta score among the swept points (full depth excluded); ties: smaller tau."""
+    best = max((p for p in points if p.tau is not None), key=lambda p: (round(p.score, 9), -p.tau))
+    return float(best.tau)
 
 
 def static_for_budget(
@@ -98,7 +103,8 @@ def static_for_budget(
     budget_layers: float,
     num_envs: int = 32,
 ) -> StaticExit:
-    """DeeR-VLA thresholds whose mean depth on the model's own val states is <= the budget."""
+    """DeeR-VLA thresholds whose mean depth on the model's own val states is <= the budget (or
+    the shallowest DeeR can reach, when tau's depth is below its first decision point)."""
     frames = []
 
     def keep(obs, slots):
@@ -115,4 +121,4 @@ def static_for_budget(
         logits = torch.cat([lam(*f) for f in frames])
     if not math.isfinite(budget_layers):
         raise EdgeNavError(f"static budget {budget_layers} layers is not finite")
-    return calibrate_static(logits, lam.exit_layers, lam.num_layers, budget_layers)
+    return calibrate_static(logits, lam.exit_layers, lam.num_layers, budget_layers, nearest=True)

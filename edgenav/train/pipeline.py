@@ -18,6 +18,7 @@ RNG state); ``resume=True`` skips what is done and continues a phase from its la
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from dataclasses import asdict, dataclass, field
@@ -34,7 +35,7 @@ from edgenav.model.lam import NavLAM, build_lam
 from edgenav.model.policies import make_policy
 from edgenav.model.trained import TrainedLAM
 from edgenav.model.variants import build_variant, is_lora_key
-from edgenav.train.calibrate import static_for_budget, sweep_tau
+from edgenav.train.calibrate import TauPoint, choose_tau, static_for_budget, sweep_tau
 from edgenav.train.data import ImitationBuffer, collect
 from edgenav.train.imitation import CurveLog, OptimConfig, make_optimizer, train_steps
 from orin_emu.atomic import atomic_path, atomic_write
@@ -48,9 +49,16 @@ class TrainPlan:
     family: str = DEFAULT_FAMILY
     arch: str = "nano"
     expert: str = "frontier"  # the expert the student imitates (env.gym_env.EXPERTS)
-    betas: tuple[float, ...] = (1.0, 0.5, 0.0)  # DAgger mixture per round
+    # DAgger mixture per round. The last is not 0: the pure learner (beta 0) got stuck in every
+    # episode (mixture SR 0.0), and training on those states took val SR from 0.21 to 0.0
+    betas: tuple[float, ...] = (1.0, 0.5, 0.25)
     episodes_per_round: int = 160
-    steps: tuple[int, ...] = (700, 400, 400)  # SGD steps after each round's data
+    # DAgger rounds with beta < 1 stop an episode after this many steps: a learner stuck in a
+    # loop otherwise fills the buffer with hundreds of near-identical states (round 2 with beta 0
+    # and 500-step episodes gave 79k samples, 3x the expert's, at mixture SR 0.0). assumption:
+    # 200 = 1.4x the expert's mean episode (143 steps: round 0, 160 train episodes).
+    dagger_max_steps: int = 200
+    steps: tuple[int, ...] = (700, 500, 600)  # SGD steps after each round's data
     stage2_steps: int = 300
     val_episodes: int = 40
     calib_samples: int = 128
@@ -159,8 +167,11 @@ class Pipeline:
                 eps = episodes[r * p.episodes_per_round : (r + 1) * p.episodes_per_round]
                 if len(eps) < p.episodes_per_round:
                     raise EdgeNavError(f"train split has too few episodes for round {r}")
-                part, records = collect(lam, train, eps, env_config(p.expert), beta, r,
-                                        p.num_envs, seed=p.seed + r)  # fmt: skip
+                cfg = env_config(p.expert)
+                if beta < 1:
+                    cfg = dataclasses.replace(cfg, max_episode_steps=p.dagger_max_steps)
+                part, records = collect(lam, train, eps, cfg, beta, r, p.num_envs,
+                                        seed=p.seed + r)  # fmt: skip
                 part.save(data)
                 sr = float(np.mean([x.metrics["success"] for x in records]))
                 self._note("rounds", [*self.history["rounds"],
@@ -252,7 +263,8 @@ class Pipeline:
                 "plan": asdict(self.plan)}  # fmt: skip
 
     def calibrate(self) -> None:
-        if (self.work / "lam.json").is_file():
+        meta_file = self.work / "lam.json"  # provisional (tau 1, no sweep) until this ends
+        if meta_file.is_file() and "tau_sweep" in json.loads(meta_file.read_text()):
             return
         t0 = time.perf_counter()
         atomic_write(self.work / "lam.json", json.dumps(self._meta()))  # provisional
@@ -260,8 +272,14 @@ class Pipeline:
         val = self._benchmark("val")
         episodes = choose_episodes(val, min(self.plan.val_episodes, len(val.episodes)),
                                    self.plan.seed)  # fmt: skip
-        qe = trained.model("edgenav-qe")
-        tau, points = sweep_tau(qe, val, episodes, num_envs=self.plan.num_envs)
+        sweep_file = self.work / "tau_sweep.json"  # kept apart: a resumed run skips the sweep
+        if sweep_file.is_file():
+            points = [TauPoint(**p) for p in json.loads(sweep_file.read_text())]
+            tau = choose_tau(points)
+        else:
+            qe = trained.model("edgenav-qe")
+            tau, points = sweep_tau(qe, val, episodes, num_envs=self.plan.num_envs)
+            atomic_write(sweep_file, json.dumps([vars(p) for p in points]))
         chosen = next(p for p in points if p.tau == tau)
         deer = trained.model("deer-vla")
         static = static_for_budget(deer, val, episodes, chosen.mean_layers, self.plan.num_envs)
