@@ -24,6 +24,7 @@ import warnings
 from edgenav.errors import EdgeNavError, EdgeNavWarning
 from orin_emu.errors import EmuError, EmuWarning
 
+DISTRIBUTION = "edgenav-qe"  # pyproject.toml [project] name
 EXIT_PIPE = 128 + signal.SIGPIPE  # what a shell reports for a process killed by SIGPIPE
 # Subcommand name -> module in edgenav.commands. Modules are imported lazily so that
 # `edgenav env ...` does not pay for importing torch and onnx.
@@ -51,9 +52,22 @@ class _Parser(argparse.ArgumentParser):
         return super()._get_values(action, arg_strings)
 
 
+def _version() -> str:
+    """The installed distribution's version (pyproject.toml is the one place it is written)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version(DISTRIBUTION)
+    except PackageNotFoundError:  # a source tree that was never installed
+        return "unknown (not installed)"
+
+
 def build_parser(argv: list[str]) -> argparse.ArgumentParser:
     parser = _Parser(prog="edgenav", description=__doc__.splitlines()[0])
     parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
+    parser.add_argument(
+        "--version", action="version", version=f"%(prog)s {_version()}", help="print the version"
+    )
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     wanted = next((a for a in argv if a in COMMANDS), None)
     for name, module in COMMANDS.items():
