@@ -35,6 +35,12 @@ FREE_KINDS = frozenset({"view"})  # never launched
 FP32_PIPE = COMPUTE_DTYPES.index("fp32")
 
 
+def pipe_of(kernel: Kernel) -> str:
+    """The math pipe a kernel runs on: matrix kinds on tensor cores in their compute dtype,
+    everything else on the FP32 CUDA cores (the rule ``KernelTable`` prices by)."""
+    return kernel.compute_dtype if kernel.kind in TENSOR_KINDS else COMPUTE_DTYPES[FP32_PIPE]
+
+
 @dataclass(frozen=True)
 class GpuEfficiency:
     """sm_87 efficiencies shared by all Orin modules (same SM, same memory controller)."""

@@ -33,7 +33,12 @@ class Units:
     gpu_s: np.ndarray  # [units] GPU time of each unit
     kernel_unit: np.ndarray  # [kernels] unit index of each launched kernel
     kernel_s: np.ndarray  # [kernels] GPU time of each launched kernel
-    kernel_names: tuple[str, ...]
+    kernel_names: tuple[str, ...]  # readable labels (``kernel_labels``), not ONNX node names
+    kernel_nodes: tuple[str, ...]  # the ONNX node each kernel is anchored at
+    kernel_kinds: tuple[str, ...]
+    kernel_flops: tuple[float, ...]
+    kernel_bytes: tuple[float, ...]  # DRAM bytes after L2 reuse
+    kernel_bounds: tuple[str, ...]  # "compute" | "memory": the larger leg of the roofline
     kernel_segments: tuple[str, ...]
     kernel_layers: tuple[int | None, ...]
     unit_labels: tuple[str, ...]  # what each enqueue is, for traces
@@ -69,6 +74,36 @@ def _lerp_kernels(lo: list[Kernel], hi: list[Kernel], w: float) -> list[Kernel]:
             )
         )
     return out
+
+
+def kernel_labels(kernels: list[Kernel], segment: str, layer: int | None) -> list[str]:
+    """Readable kernel names for traces and tables: kind, its ordinal among the pass's kernels
+    of that kind, segment and layer (``gemm#2 decoder L3``), instead of ONNX node names."""
+    seen: dict[str, int] = {}
+    out = []
+    for k in kernels:
+        seen[k.kind] = seen.get(k.kind, 0) + 1
+        at = layer if layer is not None else k.layer
+        where = k.segment or segment
+        out.append(f"{k.kind}#{seen[k.kind]} {where}" + ("" if at is None else f" L{at}"))
+    return out
+
+
+@dataclass(frozen=True)
+class PricedPass:
+    """One pass's kernels priced at one clock and DRAM share, with their roofline legs."""
+
+    kernels: list[Kernel]
+    labels: list[str]
+    launched: np.ndarray  # [kernels] bool: "view" kernels are free and never launched
+    time_s: np.ndarray  # [kernels] GPU time, runtime gap included (0 for views)
+    energy_j: np.ndarray
+    dram_bytes: np.ndarray  # after L2 reuse
+    compute_bound: np.ndarray  # [kernels] bool: compute leg >= memory leg
+
+    @property
+    def bounds(self) -> list[str]:
+        return ["compute" if c else "memory" for c in self.compute_bound.tolist()]
 
 
 class PassKernels:
@@ -148,6 +183,22 @@ class ChunkPricer:
             self._priced[key] = (times, np.where(launched, energy, 0.0))
         return self._priced[key]
 
+    def priced(self, p: Pass, clock: float, share: float = 1.0) -> PricedPass:
+        """Pass ``p`` kernel by kernel (the breakdown table and the trace read this)."""
+        table, launched = self._table(p)
+        times, joules = self._price(p, clock, share)
+        _, compute, memory = table.components_s(self.profile, self.mode, clock, share)
+        ks = self.kernels(p)
+        return PricedPass(
+            ks,
+            kernel_labels(ks, p.segment, p.layer),
+            launched,
+            times,
+            joules,
+            table.dram_bytes(self.profile, self.mode),
+            compute >= memory,
+        )
+
     def units(self, index: int, clock: float, share: float) -> Units:
         """Enqueue units of chunk ``index``: one per segment pass, or one per op (eager)."""
         key = (index, clock, share)
@@ -157,15 +208,15 @@ class ChunkPricer:
 
     def _build(self, chunk: Chunk, clock: float, share: float) -> Units:
         rt, scale = self.runtime, self.cpu_scale * 1e-6
-        cpu, gpu, k_unit, k_time, names, segs, layers = [], [], [], [], [], [], []
+        cpu, gpu, k_unit, k_time = [], [], [], []
+        per_kernel: dict[str, list] = {k: [] for k in _KERNEL_FIELDS}
         labels: list[str] = []
         energy = flops = 0.0
         for p in chunk.passes:
-            table, launched = self._table(p)
-            times, joules = self._price(p, clock, share)
-            energy += float(joules.sum())
-            flops += float(table.total_flops)
-            ks = self.kernels(p)
+            pp = self.priced(p, clock, share)
+            launched, times, ks = pp.launched, pp.time_s, pp.kernels
+            energy += float(pp.energy_j.sum())
+            flops += float(self._table(p)[0].total_flops)
             if rt.whole_segment:
                 per_op = [rt.unit_cpu_us(int(launched.sum()))]
                 per_gpu = [float(times.sum())]
@@ -176,25 +227,31 @@ class ChunkPricer:
                 owner = np.arange(len(ks))
             base = len(cpu)
             where = p.segment if p.layer is None else f"{p.segment} L{p.layer}"
-            labels += [where] if rt.whole_segment else [f"{where} {k.name}" for k in ks]
+            labels += [f"enqueue {x}" for x in ([where] if rt.whole_segment else pp.labels)]
             cpu += [c * scale for c in per_op]
             gpu += per_gpu
+            bounds = pp.bounds
             for i in np.flatnonzero(launched):
                 k_unit.append(base + owner[i])
                 k_time.append(times[i])
-                names.append(ks[i].name)
-                segs.append(p.segment)
-                layers.append(p.layer if p.layer is not None else ks[i].layer)
+                k = ks[i]
+                layer = p.layer if p.layer is not None else k.layer
+                row = (pp.labels[i], k.name, k.kind, float(k.flops), float(pp.dram_bytes[i]),
+                       bounds[i], p.segment, layer)  # fmt: skip
+                for name, value in zip(_KERNEL_FIELDS, row, strict=True):
+                    per_kernel[name].append(value)
         return Units(
             chunk.host_us * scale,
             np.asarray(cpu, dtype=np.float64),
             np.asarray(gpu, dtype=np.float64),
             np.asarray(k_unit, dtype=np.int64),
             np.asarray(k_time, dtype=np.float64),
-            tuple(names),
-            tuple(segs),
-            tuple(layers),
-            tuple(labels),
-            energy,
-            flops,
+            **{f"kernel_{name}": tuple(v) for name, v in per_kernel.items()},
+            unit_labels=tuple(labels),
+            energy_j=energy,
+            flops=flops,
         )
+
+
+# Units' per-kernel columns, in the order _build fills them
+_KERNEL_FIELDS = ("names", "nodes", "kinds", "flops", "bytes", "bounds", "segments", "layers")

@@ -14,8 +14,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from orin_emu.breakdown import StepBreakdown
 from orin_emu.memory import MemoryReport
 from orin_emu.stats import Series, StepMetrics, Timeline
+
+# exp(-3) = 5%: after three of the slow (heatsink) time constants the temperature rise is within
+# 5% of its steady state, the usual "settled" criterion for a first-order response.
+SETTLE_TIME_CONSTANTS = 3.0
 
 
 def _timeline_json(rows: list[tuple[float, float, float]]) -> dict[str, list[float | None]]:
@@ -27,6 +32,14 @@ def _timeline_json(rows: list[tuple[float, float, float]]) -> dict[str, list[flo
         "temp_c": [num(r[1]) for r in rows],
         "clock_mhz": [num(r[2]) for r in rows],
     }
+
+
+def _power_text(pw: dict, mode: str | None) -> str:
+    text = f"mean {pw['mean']:.1f} W  peak {pw['peak']:.1f} W"
+    if pw["budget"] is None:
+        return text
+    verdict = "within" if pw["within_budget"] else "OVER"
+    return f"{text}  ({verdict} the {mode} budget of {pw['budget']:.0f} W)"
 
 
 @dataclass
@@ -46,6 +59,12 @@ class RunResult:
     bg_on_fraction: float = 0.0
     thermal_shutdown: bool = False
     inputs: dict = field(default_factory=dict)
+    power_budget_w: float | None = None  # the power mode's module budget
+    peak_power_w: float = 0.0  # highest per-step average module power
+    throughput_unit: str = "TFLOPS"  # "TOPS" where the priced format does integer math
+    duration_s: float = 0.0  # emulated time of the whole run
+    thermal_tau_s: float | None = None  # the thermal model's slow time constant (None: off)
+    breakdown: StepBreakdown | None = None  # one full-depth step kernel by kernel, on request
 
     @property
     def latency_s(self) -> np.ndarray:
@@ -66,6 +85,49 @@ class RunResult:
             return None
         return float(tokens * seconds.count / seconds.sum())
 
+    def power(self) -> dict:
+        """Module power while steps run (energy / latency, background load left out, as in
+        ``energy_mj_per_step``) against the power mode's budget."""
+        m = self.metrics
+        total_s = m.latency.sum()
+        mean = float(m.energy.sum() / total_s) if total_s > 0 else 0.0
+        budget = self.power_budget_w
+        return {
+            "mean": mean,
+            "peak": float(self.peak_power_w),
+            "budget": budget,
+            "within_budget": budget is None or max(mean, self.peak_power_w) <= budget,
+        }
+
+    def warnings(self) -> list[str]:
+        """What makes the figures less than they seem: power over budget, an unsettled
+        thermal state."""
+        out = []
+        pw = self.power()
+        mode = self.inputs.get("power_mode", "this")
+        if not pw["within_budget"]:
+            which = "mean" if pw["mean"] > pw["budget"] else "peak"
+            out.append(
+                f"{which} power {max(pw['mean'], pw['peak']):.1f} W exceeds the {mode} mode's "
+                f"budget of {pw['budget']:.0f} W: a real module would cap its clocks"
+            )
+        settle = self.settle_s
+        if settle is not None and self.duration_s < settle:
+            step_s = self.duration_s / max(self.metrics.steps, 1)
+            need = math.ceil(settle / step_s) if step_s > 0 else 0
+            out.append(
+                f"the run emulates {self.duration_s:.3g} s, short of the {settle:.0f} s the "
+                f"thermal model needs to approach steady state ({SETTLE_TIME_CONSTANTS:g} x "
+                f"its {self.thermal_tau_s:.0f} s heatsink time constant): temperature and "
+                f"throttling are not settled; run more --steps (about {need})"
+            )
+        return out
+
+    @property
+    def settle_s(self) -> float | None:
+        """Emulated time after which the thermal state is within 5% of steady (None: off)."""
+        return None if self.thermal_tau_s is None else SETTLE_TIME_CONSTANTS * self.thermal_tau_s
+
     def summary(self, samples: bool = False) -> dict:
         """The contract's JSON object: metrics first, then the inputs echoed; ``samples`` adds
         ``latency_samples_ms`` (every step)."""
@@ -76,6 +138,8 @@ class RunResult:
             "latency_ms": m.latency.summary(scale=1e3),
             "peak_memory_gb": self.memory.total_bytes / 1e9,
             "achieved_tflops": float(m.flops.sum() / total_s / 1e12) if total_s > 0 else 0.0,
+            "throughput_unit": self.throughput_unit,  # of achieved_tflops: TOPS for integer math
+            "power_w": self.power(),
             "energy_mj_per_step": float(m.energy.mean() * 1e3),
             "decode_tokens_per_s": self._rate(self.decode_tokens, m.decode),
             "prefill_tokens_per_s": self._rate(self.prefill_tokens, m.prefill),
@@ -86,11 +150,16 @@ class RunResult:
             "cpu_load_measured": self.bg_on_fraction,
             "thermal_shutdown": self.thermal_shutdown,
             "timeline": _timeline_json(self.timeline.rows()),
+            "emulated_s": self.duration_s,
+            "thermal_settle_s": self.settle_s,
+            "warnings": self.warnings(),
         }
         if samples:
             out["latency_samples_ms"] = [round(x * 1e3, 6) for x in self.latency_s.tolist()]
         if self.deadline:
             out["deadline_miss_ratio"] = m.misses / m.steps
+        if self.breakdown is not None:
+            out |= self.breakdown.to_dict()
         out["inputs"] = dict(self.inputs)
         return out
 
@@ -115,8 +184,9 @@ class RunResult:
                 f"{'fits' if mem['fits'] else 'DOES NOT FIT'} in "
                 f"{mem['available_gb']:.1f} GB)",
             ),
-            ("achieved", f"{s['achieved_tflops']:.2f} TFLOPS"),
+            ("achieved", f"{s['achieved_tflops']:.2f} {s['throughput_unit']}"),
             ("energy", f"{s['energy_mj_per_step']:.1f} mJ/step"),
+            ("power", _power_text(s["power_w"], inp.get("power_mode"))),
         ]
         if s["decode_tokens_per_s"] is not None:
             rows.append(
@@ -152,5 +222,6 @@ class RunResult:
             )
         if "deadline_miss_ratio" in s:
             rows.append(("deadline misses", f"{s['deadline_miss_ratio']:.1%}"))
+        rows += [("WARNING", w) for w in s["warnings"]]
         width = max(len(k) for k, _ in rows)
         return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)

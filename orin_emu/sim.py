@@ -36,6 +36,7 @@ import numpy as np
 import simpy
 from tqdm import tqdm
 
+from orin_emu.breakdown import step_breakdown
 from orin_emu.chrome_trace import write_trace
 from orin_emu.errors import EmuError
 from orin_emu.formats import WeightFormat, get_format
@@ -168,6 +169,7 @@ class Recorder:
     timeline: Timeline = field(default_factory=Timeline)  # (t, temp, clock) rows
     trace: list[tuple] = field(default_factory=list)  # (tid, name, start_s, dur_s, args)
     bg_on_s: float = 0.0
+    peak_power_w: float = 0.0  # highest per-step average module power (background left out)
     thermal_shutdown: bool = False  # the junction reached shutdown_c (a real module powers off)
 
     def __post_init__(self) -> None:
@@ -332,6 +334,8 @@ class Simulator:
                 rows.append((latency, energy + own_w * latency, flops, pre, dec))
                 misses += int(period is not None and self.env.now > (step + 1) * period)
             self.rec.metrics.add(*zip(*rows, strict=True), misses=misses)
+            peak = max((e / t for t, e, *_ in rows if t > 0), default=0.0)
+            self.rec.peak_power_w = max(self.rec.peak_power_w, peak)
 
     def _step(self, step: int, route: int, draw: tuple[list, list, list], detailed_steps: int):
         """One step's chunks (one event each, or kernel by kernel in the first
@@ -382,6 +386,10 @@ class Simulator:
                             {
                                 "segment": units.kernel_segments[k],
                                 "layer": units.kernel_layers[k],
+                                "node": units.kernel_nodes[k],
+                                "flops": units.kernel_flops[k],
+                                "bytes": units.kernel_bytes[k],
+                                "bound": units.kernel_bounds[k],
                                 **tag,
                             },
                         )
@@ -397,7 +405,7 @@ class Simulator:
             yield env.timeout(host)
         for unit, cpu in enumerate(units.cpu_s):
             dur = cpu * slowdown * jitter
-            rec.trace.append(("cpu", f"enqueue {units.unit_labels[unit]}", env.now, dur, tag))
+            rec.trace.append(("cpu", units.unit_labels[unit], env.now, dur, tag))
             yield env.timeout(dur)
             queue.put(unit)
         yield drained
@@ -424,19 +432,32 @@ class Simulator:
         return rec
 
 
+def _throughput_unit(model: SimModel, cfg: SimConfig) -> str:
+    """TOPS where the priced weight format does its GEMMs in integer math, else TFLOPS."""
+    fmt = cfg.precision
+    if fmt is None and model.manifest.precision:
+        fmt = get_format(model.manifest.precision)
+    return "TOPS" if fmt is not None and fmt.int8_activations else "TFLOPS"
+
+
 def emulate(
     model: SimModel,
     plan: StepPlan,
     cfg: SimConfig,
     *,
     trace_out: str | None = None,
+    trace_steps: int = 1,
     inputs: dict | None = None,
     samples: bool = False,
+    breakdown: bool = False,
 ) -> RunResult:
-    """Run ``plan`` on ``model`` under ``cfg`` and collect the report (and a trace of step 0);
-    ``samples`` keeps every step's latency (8 bytes a step) for ``summary(samples=True)``."""
+    """Run ``plan`` on ``model`` under ``cfg`` and collect the report (and a trace of the first
+    ``trace_steps`` steps); ``samples`` keeps every step's latency (8 bytes a step) for
+    ``summary(samples=True)``; ``breakdown`` adds the kernels of one full-depth step."""
+    if trace_out and not 1 <= trace_steps <= plan.steps:
+        raise EmuError(f"--trace-steps {trace_steps}: must be in [1, --steps {plan.steps}]")
     sim = Simulator(model, plan, cfg, samples)
-    rec = sim.run(detailed_steps=1 if trace_out else 0)
+    rec = sim.run(detailed_steps=trace_steps if trace_out else 0)
     chunks = plan.chunks
     route0 = plan.routes[-1]
     result = RunResult(
@@ -453,12 +474,18 @@ def emulate(
         bg_on_fraction=rec.bg_on_s / sim.env.now if sim.env.now > 0 else 0.0,
         thermal_shutdown=rec.thermal_shutdown,
         inputs=dict(inputs or {}),
+        power_budget_w=sim.mode.power_budget_w,
+        peak_power_w=rec.peak_power_w,
+        throughput_unit=_throughput_unit(model, cfg),
+        duration_s=sim.env.now,
+        thermal_tau_s=sim.thermal.rc.time_constants_s[1] if sim.thermal else None,
+        breakdown=step_breakdown(sim.pricer, plan, sim.cap_mhz) if breakdown else None,
     )
     if trace_out:
         meta = {
             "device": f"{cfg.profile.name} {sim.mode.name}",
-            "step": 0,
-            "exit_layer": int(plan.route_layers[plan.step_routes[0]]),
+            "steps": trace_steps,
+            "exit_layers": [int(plan.route_layers[r]) for r in plan.step_routes[:trace_steps]],
         }
         write_trace(trace_out, rec.trace, meta)
     return result
@@ -470,10 +497,10 @@ def run_workload(
     opts: WorkloadOptions,
     cfg: SimConfig,
     *,
-    trace_out: str | None = None,
     inputs: dict | None = None,
-    samples: bool = False,
+    **kwargs,
 ) -> RunResult:
-    """Plan the named workload (with the runtime's per-token host cost) and emulate it."""
+    """Plan the named workload (with the runtime's per-token host cost) and emulate it;
+    ``kwargs`` are :func:`emulate`'s (trace, samples, breakdown)."""
     plan = build_plan(workload, model, opts, token_us=cfg.runtime.token_us)
-    return emulate(model, plan, cfg, trace_out=trace_out, inputs=inputs, samples=samples)
+    return emulate(model, plan, cfg, inputs=inputs, **kwargs)

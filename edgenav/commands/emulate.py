@@ -20,6 +20,7 @@ from orin_emu.runtime import NF4_KERNELS, RUNTIMES
 from orin_emu.workload import WORKLOADS
 
 if TYPE_CHECKING:
+    from orin_emu.breakdown import StepBreakdown
     from orin_emu.report import RunResult
 
 
@@ -125,21 +126,156 @@ def run(args: argparse.Namespace) -> RunResult:
     model = load_model(args)
     echo = inputs_echo(args, model, mode.name)
     return run_workload(
-        model, args.workload, opts, cfg, trace_out=args.trace_out, inputs=echo, samples=args.samples
+        model,
+        args.workload,
+        opts,
+        cfg,
+        trace_out=args.trace_out,
+        trace_steps=args.trace_steps,
+        inputs=echo,
+        samples=args.samples,
+        breakdown=args.breakdown,
     )
+
+
+def _si(value: float, unit: str) -> str:
+    """1.2e9 -> '1.20 G<unit>' (table columns stay narrow over nine decades)."""
+    for scale, prefix in ((1e12, "T"), (1e9, "G"), (1e6, "M"), (1e3, "k")):
+        if abs(value) >= scale:
+            return f"{value / scale:.2f} {prefix}{unit}"
+    return f"{value:.0f} {unit}"
+
+
+def _intensity(x: float) -> str:
+    return "inf" if x == float("inf") else f"{x:.1f}"
+
+
+COST_COLUMNS = (
+    f"{'FLOPs':>11}  {'bytes':>10}  {'FLOP/B':>7}  {'bound':<7}  {'time ms':>8}  {'share':>6}"
+)
+
+
+def _cost_cells(x) -> str:
+    """The cost columns of a kernel or layer row (``COST_COLUMNS``)."""
+    return (
+        f"{_si(x.flops, 'FLOP'):>11}  {_si(x.bytes, 'B'):>10}  {_intensity(x.intensity):>7}  "
+        f"{x.bound:<7}  {x.time_s * 1e3:>8.3f}  {x.share:>6.1%}"
+    )
+
+
+def breakdown_table(bd: StepBreakdown, top: int | None = None) -> str:
+    """Per-layer then per-kernel rows of one step (the ``top`` slowest kernels, or all)."""
+    roofs = ", ".join(f"{d} {v / 1e12:.1f}" for d, v in bd.peak_flops_per_s.items())
+    head = (
+        f"one full-depth step at {bd.clock_mhz:.0f} MHz: GPU time {bd.gpu_s * 1e3:.3f} ms "
+        f"(peak tera-ops/s: {roofs}; DRAM {bd.dram_bytes_per_s / 1e9:.0f} GB/s)"
+    )
+    lines = [head, "", f"{'layer':<24}  {'kernels':>7}  {COST_COLUMNS}"]
+    for x in bd.layers():
+        where = x.segment + ("" if x.layer is None else f" L{x.layer}")
+        lines.append(f"{where:<24}  {x.kernels:>7}  {_cost_cells(x)}")
+    kernels = sorted(bd.kernels, key=lambda k: -k.time_s)[:top] if top else bd.kernels
+    title = f"kernel ({len(kernels)} slowest of {len(bd.kernels)})" if top else "kernel"
+    lines += ["", f"{title:<32}  {'node':<20}  {COST_COLUMNS}"]
+    lines += [f"{k.name:<32}  {k.node[:20]:<20}  {_cost_cells(k)}" for k in kernels]
+    return "\n".join(lines)
+
+
+def plot_roofline(bd: StepBreakdown, path: str) -> None:
+    """Kernels as points (intensity, achieved FLOP/s) under the compute roofs and DRAM slope."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    pts = [k for k in bd.kernels if 0 < k.bytes and k.flops > 0 and k.time_s > 0]
+    if not pts:
+        raise EdgeNavError(f"--plot {path}: the step has no kernel with both FLOPs and bytes")
+    x = np.array([k.intensity for k in pts])
+    y = np.array([k.flops / k.time_s for k in pts])
+    lo, hi = min(x.min(), 0.1) / 2, max(x.max(), 1e4) * 2
+    grid = np.geomspace(lo, hi, 200)
+    fig, ax = plt.subplots(figsize=(7, 5))
+    for pipe, peak in bd.peak_flops_per_s.items():
+        ax.plot(grid, np.minimum(peak, grid * bd.dram_bytes_per_s), lw=1, label=f"{pipe} roof")
+    for bound, marker in (("compute", "o"), ("memory", "s")):
+        sel = np.array([k.bound == bound for k in pts])
+        if sel.any():
+            ax.scatter(x[sel], y[sel], s=12, marker=marker, alpha=0.6, label=f"{bound}-bound")
+    ax.set(xscale="log", yscale="log", xlabel="arithmetic intensity (FLOP / DRAM byte)")
+    ax.set(ylabel="achieved FLOP/s", title=f"roofline, one step at {bd.clock_mhz:.0f} MHz")
+    ax.legend(fontsize=8)
+    ax.grid(True, which="both", lw=0.3)
+    try:
+        fig.savefig(path, dpi=120)
+    except OSError as err:
+        raise EdgeNavError(f"--plot {path}: cannot write: {err.strerror or err}") from None
+    finally:
+        plt.close(fig)
+
+
+BREAKDOWN_TOP = 25  # kernels in the text table (the JSON has them all)
 
 
 def _main(args: argparse.Namespace) -> int:
     if args.samples and not args.json:
         raise EdgeNavError("--samples adds per-step latencies to --json; give --json too")
+    if args.plot and not args.breakdown:
+        raise EdgeNavError("--plot draws the --breakdown's roofline; give --breakdown too")
+    if args.plot and not str(args.plot).lower().endswith(".png"):
+        raise EdgeNavError(f"--plot {args.plot}: expected a .png file name")
     result = run(args)
+    if args.plot:
+        plot_roofline(result.breakdown, args.plot)
     if args.json:
         print(json.dumps(result.summary(samples=args.samples)))
-    else:
-        print(result.table())
-        if args.trace_out:
-            print(f"trace of step 0 written to {args.trace_out}")
+        return 0
+    print(result.table())
+    if args.breakdown:
+        print()
+        print(breakdown_table(result.breakdown, BREAKDOWN_TOP))
+    if args.plot:
+        print(f"roofline plot written to {args.plot}")
+    if args.trace_out:
+        steps = "step 0" if args.trace_steps == 1 else f"steps 0-{args.trace_steps - 1}"
+        print(f"trace of {steps} written to {args.trace_out}")
     return 0
+
+
+def _choices(names) -> str:
+    return ", ".join(names)
+
+
+def _profiles_epilog() -> str:
+    """Each shipped profile's power modes and cooling keys: they depend on the profile, so they
+    are listed here rather than as argparse choices."""
+    from orin_emu.profile import list_profiles, load_profile
+
+    lines = ["profiles (--profile), their --power-mode and --cooling values:"]
+    for name in list_profiles():
+        prof = load_profile(name)
+        th = prof.thermal
+        lines.append(
+            f"  {name}: modes {_choices(prof.power_modes)} (default {prof.default_power_mode});"
+            f" cooling {_choices(th.r_c_per_w)} (default {th.default_cooling})"
+        )
+    return "\n".join(lines)
+
+
+def _workloads_epilog() -> str:
+    lines = ["workloads (--workload):"]
+    lines += [f"  {w.name}: {w.description}" for w in WORKLOADS]
+    return "\n".join(lines)
+
+
+EXAMPLES = """examples:
+  edgenav emulate --arch openvla-7b --precision nf4 --profile jetson-agx-orin-32gb \\
+      --workload nav-step --exit-layers 6,12,18 --exit-probs 0.3,0.1,0.05
+  edgenav emulate --arch openvla-7b --profile jetson-orin-nx-16gb --power-mode 25W \\
+      --workload nav-step --ambient-c 45 --cooling passive --steps 2000
+  edgenav emulate --onnx model.onnx --profile jetson-orin-nano-8gb --workload single-pass \\
+      --breakdown --plot roofline.png --trace-out trace.json --trace-steps 3"""
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -152,41 +288,131 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--precision",
         choices=FORMATS.names(),
         default=None,
-        help="stored weight format (default: as the graph stores it)",
+        help="stored weight format; choices: %(choices)s (default: as the graph stores it)",
     )
-    p.add_argument("--profile", required=True, help="profile name (profiles/) or a .toml path")
-    p.add_argument("--power-mode", default=None, help="nvpmodel mode name (default: profile's)")
-    p.add_argument("--runtime", choices=RUNTIMES.names(), default="tensorrt")
-    p.add_argument("--workload", choices=WORKLOADS.names(), required=True)
-    p.add_argument("--prompt-tokens", type=int, default=None)
-    p.add_argument("--new-tokens", type=int, default=None)
-    p.add_argument("--steps", type=int, default=100)
+    p.add_argument(
+        "--profile", required=True, help="Jetson profile name (listed below) or a .toml path"
+    )
+    p.add_argument(
+        "--power-mode",
+        default=None,
+        help="nvpmodel mode; the profile's modes are listed below (default: the profile's)",
+    )
+    p.add_argument(
+        "--runtime",
+        choices=RUNTIMES.names(),
+        default="tensorrt",
+        help="inference runtime; choices: %(choices)s (default: %(default)s)",
+    )
+    p.add_argument(
+        "--workload",
+        choices=WORKLOADS.names(),
+        required=True,
+        help="what one step runs; choices: %(choices)s (explained below)",
+    )
+    p.add_argument(
+        "--prompt-tokens",
+        type=int,
+        default=None,
+        help="prompt length of llm-decode / sequence of single-pass (default: the workload's)",
+    )
+    p.add_argument(
+        "--new-tokens",
+        type=int,
+        default=None,
+        help="tokens decoded per step (llm-decode; default: the workload's)",
+    )
+    p.add_argument("--steps", type=int, default=100, help="steps to emulate (default: %(default)s)")
     depth = p.add_argument_group("variable depth (nav-step)")
-    depth.add_argument("--exit-layers", type=_int_list, default=None, help="e.g. 6,12,18")
+    depth.add_argument(
+        "--exit-layers",
+        type=_int_list,
+        default=None,
+        help="early-exit layers, e.g. 6,12,18 (default: none, full depth)",
+    )
     depth.add_argument(
         "--exit-probs",
         type=_float_list,
         default=None,
-        help="fraction of steps leaving at each exit, e.g. 0.3,0.1,0.05",
+        help="fraction of steps leaving at each exit, e.g. 0.3,0.1,0.05 (default: none)",
     )
-    depth.add_argument("--depth-trace", default=None, help="file: one exit layer per step per line")
-    p.add_argument("--cpu-load", type=float, default=0.0, help="background CPU utilisation 0..1")
-    p.add_argument("--ambient-c", type=float, default=None)
-    p.add_argument("--cooling", default=None, help="cooling solution (profile's r_c_per_w keys)")
-    p.add_argument("--clock-cap", type=float, default=1.0, help="fixed GPU clock cap, 0..1 of max")
-    p.add_argument("--no-thermal", action="store_true", help="no thermal model / DVFS")
+    depth.add_argument(
+        "--depth-trace",
+        default=None,
+        help="file with one exit layer per step per line, instead of --exit-probs",
+    )
     p.add_argument(
-        "--period-ms", type=float, default=None, help="control period (default: back to back)"
+        "--cpu-load",
+        type=float,
+        default=0.0,
+        help="background CPU utilisation 0..1 (default: %(default)s)",
     )
-    p.add_argument("--nf4-kernel", choices=NF4_KERNELS, default="bnb")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument(
+        "--ambient-c", type=float, default=None, help="ambient temperature C (default: profile's)"
+    )
+    p.add_argument(
+        "--cooling",
+        default=None,
+        help="cooling solution, one of the profile's keys listed below (default: profile's)",
+    )
+    p.add_argument(
+        "--clock-cap",
+        type=float,
+        default=1.0,
+        help="fixed GPU clock cap, fraction of max 0.05..1 (default: %(default)s)",
+    )
+    p.add_argument(
+        "--no-thermal", action="store_true", help="no thermal model / DVFS (default: modelled)"
+    )
+    p.add_argument(
+        "--period-ms",
+        type=float,
+        default=None,
+        help="control period in ms; misses are counted (default: steps back to back)",
+    )
+    p.add_argument(
+        "--nf4-kernel",
+        choices=NF4_KERNELS,
+        default="bnb",
+        help="how NF4 GEMMs run; choices: %(choices)s (default: %(default)s)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="random seed (default: %(default)s)")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     p.add_argument(
         "--samples",
         action="store_true",
         help="with --json: add latency_samples_ms, every step's latency (8 bytes a step)",
     )
-    p.add_argument("--trace-out", default=None, help="write a Chrome/Perfetto trace of step 0")
+    p.add_argument(
+        "--trace-out", default=None, help="write a Chrome/Perfetto trace (ui.perfetto.dev) here"
+    )
+    p.add_argument(
+        "--trace-steps",
+        type=_positive_int,
+        default=1,
+        help="steps the trace covers, from step 0 (default: %(default)s)",
+    )
+    p.add_argument(
+        "--breakdown",
+        action="store_true",
+        help="per-kernel and per-layer roofline table of one full-depth step (and in --json)",
+    )
+    p.add_argument(
+        "--plot",
+        default=None,
+        metavar="FILE.png",
+        help="with --breakdown: write a roofline plot of the step's kernels",
+    )
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a positive integer")
+    return value
 
 
 def register(sub) -> None:
@@ -194,6 +420,8 @@ def register(sub) -> None:
         "emulate",
         help="emulate a model on a Jetson Orin profile",
         description=__doc__.splitlines()[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="\n\n".join((_workloads_epilog(), _profiles_epilog(), EXAMPLES)),
     )
     add_arguments(p)
     p.set_defaults(func=_main)
