@@ -91,12 +91,12 @@ class RunResult:
         m = self.metrics
         total_s = m.latency.sum()
         mean = float(m.energy.sum() / total_s) if total_s > 0 else 0.0
-        budget = self.power_budget_w
+        peak, budget = float(self.peak_power_w), self.power_budget_w
         return {
             "mean": mean,
-            "peak": float(self.peak_power_w),
+            "peak": peak,
             "budget": budget,
-            "within_budget": budget is None or max(mean, self.peak_power_w) <= budget,
+            "within_budget": bool(budget is None or max(mean, peak) <= budget),
         }
 
     def warnings(self) -> list[str]:

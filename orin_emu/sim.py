@@ -335,7 +335,7 @@ class Simulator:
                 misses += int(period is not None and self.env.now > (step + 1) * period)
             self.rec.metrics.add(*zip(*rows, strict=True), misses=misses)
             peak = max((e / t for t, e, *_ in rows if t > 0), default=0.0)
-            self.rec.peak_power_w = max(self.rec.peak_power_w, peak)
+            self.rec.peak_power_w = max(self.rec.peak_power_w, float(peak))
 
     def _step(self, step: int, route: int, draw: tuple[list, list, list], detailed_steps: int):
         """One step's chunks (one event each, or kernel by kernel in the first
