@@ -116,6 +116,12 @@ def test_trace_has_readable_names_costs_and_n_steps(capsys, graph, tmp_path):
     assert {e["name"] for e in gpu} == {"gemm#1 single", "elementwise#1 single"}
 
 
+def test_traced_run_prints_plain_json_power(capsys, graph, tmp_path):
+    """Kernel-by-kernel steps carry numpy times: the power figures must still be plain JSON."""
+    s = summary(capsys, graph, "--trace-out", str(tmp_path / "t.json"), "--period-ms", "5")
+    assert isinstance(s["power_w"]["within_budget"], bool) and s["power_w"]["peak"] > 0
+
+
 def test_trace_steps_beyond_the_run_is_an_error(capsys, graph, tmp_path):
     _, err = emulate(capsys, graph, "--trace-out", str(tmp_path / "t.json"), "--trace-steps",
                      "9", code=2)  # fmt: skip
