@@ -73,7 +73,16 @@ FORMAT = "orin-emu-segments/1"
 MAX_TOKENS = 131072  # Llama 3.1's context window (128k tokens): per pass, per token kind
 MAX_LAYERS = 1024  # assumption: 8x the deepest published decoder (Llama 3.1 405B: 126 layers)
 MAX_MANIFEST_BYTES = 16 << 20  # assumption: 1024 layers of segments take ~200 kB of JSON
-ROLES = ("vision", "embed", "decoder", "exit_head", "final_head", "lm_head", "single")
+# Segment role -> the part of a model it holds (reports name parts by these words).
+ROLES = {
+    "vision": "vision towers + projectors",
+    "embed": "embeddings",
+    "decoder": "decoder linears",
+    "exit_head": "exit heads",
+    "final_head": "final head",
+    "lm_head": "lm head",
+    "single": "graph",
+}
 _SEGMENT_KEYS = ("name", "role", "onnx", "layers", "after_layer", "precision",
                  "shares_weights_with", "params")  # fmt: skip
 _MANIFEST_KEYS = ("format", "model", "variant", "precision", "num_layers", "exit_layers",

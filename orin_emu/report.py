@@ -118,6 +118,8 @@ class RunResult:
             ("achieved", f"{s['achieved_tflops']:.2f} TFLOPS"),
             ("energy", f"{s['energy_mj_per_step']:.1f} mJ/step"),
         ]
+        if "parts" in inp:  # which parts are stored in which format
+            rows.insert(1, ("parts", ", ".join(f"{k} {v}" for k, v in inp["parts"].items())))
         if s["decode_tokens_per_s"] is not None:
             rows.append(
                 (

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import onnx
 
@@ -24,6 +25,9 @@ from orin_emu.lowering import lower, reprice_weights
 from orin_emu.manifest import Manifest, SegmentSpec
 from orin_emu.onnx_trace import stored_weight_bytes, trace_onnx
 from orin_emu.runtime import FP16_ROLES, Runtime
+
+if TYPE_CHECKING:
+    from orin_emu.precision_map import PrecisionMap
 
 WEIGHT_DIMS = {"seq": 1, "past": 1}  # weights do not depend on dims; any small binding works
 
@@ -55,6 +59,22 @@ class SegmentedModel:
         single = SegmentSpec(name="single", role="single", onnx=path.name)
         manifest = Manifest(model=path.stem, num_layers=0, segments=(single,), variant="onnx")
         return cls(manifest, path.resolve().parent, cache)
+
+    def with_precisions(self, precisions: PrecisionMap) -> SegmentedModel:
+        """The same graphs with every segment stored as ``precisions`` says (what an exporter
+        writing that map into manifest.json gives)."""
+        return SegmentedModel(precisions.apply(self.manifest), self.root, self.cache)
+
+    def formats(
+        self, precision: WeightFormat | None = None, runtime: Runtime | None = None
+    ) -> dict[str, str | None]:
+        """Segment name -> the format its weights are priced in (None: as the graph stores
+        them), as ``kernels`` and ``weight_bytes`` resolve it."""
+        out = {}
+        for seg in self.manifest.segments:
+            fmt = self._format(precision, seg, runtime)
+            out[seg.name] = fmt.name if fmt is not None else None
+        return out
 
     # ---- traces and kernels
     def trace(self, segment_name: str, *, seq: int, past: int = 0) -> list[OpNode]:

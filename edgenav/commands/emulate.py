@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING
 
 from edgenav.commands.args import comma_list
 from edgenav.errors import EdgeNavError
+from edgenav.model.variant_table import VARIANTS, get_variant
 from orin_emu.formats import FORMATS
 from orin_emu.runtime import NF4_KERNELS, RUNTIMES
 from orin_emu.workload import WORKLOADS
@@ -27,11 +28,30 @@ _int_list = comma_list(int, "integers")
 _float_list = comma_list(float, "numbers")
 
 
+def _variant(args: argparse.Namespace):
+    """The --variant's table entry (None without one); it fixes precisions and exits."""
+    name = getattr(args, "variant", None)
+    if name is None:
+        return None
+    for flag, given in (("--onnx", args.onnx), ("--precision", args.precision),
+                        ("--exit-layers", args.exit_layers)):  # fmt: skip
+        if given:
+            raise EdgeNavError(
+                f"--variant {name} fixes the precision map and the exits of an --arch; "
+                f"drop {flag} (an export already carries its variant's)"
+            )
+    return get_variant(name)
+
+
 def _exit_layers(args: argparse.Namespace) -> tuple[int, ...]:
-    """Exit heads to export: --exit-layers, else the exits a --depth-trace visits."""
+    """Exit heads to export: the --variant's, --exit-layers, else the exits a --depth-trace
+    visits."""
     from edgenav.arch.config import load_arch
     from orin_emu.workload import read_depth_trace
 
+    variant = _variant(args)
+    if variant is not None:
+        return variant.exit_layers
     if args.exit_layers or not args.depth_trace:
         return tuple(args.exit_layers or ())
     cfg = load_arch(args.arch)
@@ -49,12 +69,23 @@ def load_model(args: argparse.Namespace):
         return SegmentedModel.from_onnx(path)
     from edgenav.model.arch_export import export_arch
 
-    return SegmentedModel.load(export_arch(args.arch, _exit_layers(args)))
+    model = SegmentedModel.load(export_arch(args.arch, _exit_layers(args)))
+    variant = _variant(args)
+    return model if variant is None else model.with_precisions(variant.precision_map)
 
 
-def inputs_echo(args: argparse.Namespace, model, mode: str) -> dict:
+def parts(model, cfg) -> dict[str, str]:
+    """Which parts are priced in which format (vision towers, embeddings, decoder, heads)."""
+    from orin_emu.precision_map import parts as by_part
+
+    roles = {s.name: s.role for s in model.manifest.segments}
+    return by_part(model.formats(cfg.precision, cfg.runtime), roles)
+
+
+def inputs_echo(args: argparse.Namespace, model, mode: str, cfg=None) -> dict:
     keys = (
         "arch",
+        "variant",
         "onnx",
         "precision",
         "profile",
@@ -74,7 +105,9 @@ def inputs_echo(args: argparse.Namespace, model, mode: str) -> dict:
         "nf4_kernel",
         "seed",
     )
-    echo = {k: getattr(args, k) for k in keys}
+    echo = {k: getattr(args, k, None) for k in keys}
+    if cfg is not None and hasattr(model, "formats"):
+        echo["parts"] = parts(model, cfg)
     echo |= {
         "power_mode": mode,
         "thermal": not args.no_thermal,
@@ -94,7 +127,11 @@ def run(args: argparse.Namespace) -> RunResult:
 
     if args.workload == "single-pass" and not args.onnx:
         raise EdgeNavError("--workload single-pass needs --onnx PATH (one forward of a graph)")
-    if args.exit_probs and not args.exit_layers:
+    # a --variant's exits where --exit-probs says how often steps leave there (as an export)
+    exits = tuple(args.exit_layers or ())
+    if _variant(args) and args.exit_probs:
+        exits = _exit_layers(args)
+    if args.exit_probs and not exits:
         raise EdgeNavError("--exit-probs needs --exit-layers")
     profile = load_profile(args.profile)
     mode = profile.mode(args.power_mode)
@@ -116,14 +153,14 @@ def run(args: argparse.Namespace) -> RunResult:
         steps=args.steps,
         prompt_tokens=args.prompt_tokens,
         new_tokens=args.new_tokens,
-        exit_layers=tuple(args.exit_layers or ()),
+        exit_layers=exits,
         exit_probs=tuple(args.exit_probs or ()),
         depth_trace=args.depth_trace,
         seed=args.seed,
     )
     check_options(opts)  # before the (slow, cached) export
     model = load_model(args)
-    echo = inputs_echo(args, model, mode.name)
+    echo = inputs_echo(args, model, mode.name, cfg)
     return run_workload(
         model, args.workload, opts, cfg, trace_out=args.trace_out, inputs=echo, samples=args.samples
     )
@@ -147,6 +184,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     src.add_argument("--arch", help="built-in architecture name or a config.json path")
     src.add_argument(
         "--onnx", help="any ONNX graph (one segment), or an `edgenav export` folder/manifest.json"
+    )
+    p.add_argument(
+        "--variant",
+        choices=list(VARIANTS),
+        default=None,
+        help="with --arch: price that variant (its precision map: FP16 vision towers, "
+        "projectors, embeddings and heads, quantized decoder linears; its exit heads)",
     )
     p.add_argument(
         "--precision",

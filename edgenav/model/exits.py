@@ -16,12 +16,13 @@ import torch.nn.functional as F
 from torch import nn
 
 from edgenav.errors import EdgeNavError
+from edgenav.model.variant_table import EXIT_LAYERS
 
 ACTIONS: tuple[str, ...] = ("STOP", "FORWARD", "LEFT", "RIGHT")
 NUM_ACTIONS = len(ACTIONS)
 MAX_ENTROPY = math.log(NUM_ACTIONS)  # ln 4: the entropy of the uniform distribution
 HEAD_HIDDEN = 256  # the seed paper's exit MLP width
-DEFAULT_EXIT_LAYERS: tuple[int, ...] = (6, 12, 18)
+DEFAULT_EXIT_LAYERS: tuple[int, ...] = EXIT_LAYERS  # the variant table holds the one list
 
 
 class ActionHead(nn.Module):

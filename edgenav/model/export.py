@@ -191,11 +191,8 @@ def _lam_manifest(lam: NavLAM, spec, merge: bool):
 
 
 def _with_lam_details(manifest: Manifest, lam: NavLAM, spec, merge: bool) -> Manifest:
-    default = {"decoder": spec.precision}
-    segments = tuple(
-        s if s.precision else replace(s, precision=default.get(s.role, "fp16"))
-        for s in manifest.segments
-    )
+    manifest = spec.precision_map.apply(manifest)  # the variant table's one map
+    segments = manifest.segments
     lora = spec.adapters == "lora"
     lam_info = {
         "weights": spec.weights,

@@ -2,7 +2,9 @@
 so the CLI and the emulator path can list and validate variants cheaply.
 
 ``Variant.weights`` names the stored weight format of the decoder linears in orin_emu's format
-registry (``gptq4`` is the alias of ``w4a16``); ``Variant.precision`` is that format's name.
+registry (``gptq4`` is the alias of ``w4a16``); ``Variant.precision`` is that format's name, and
+``Variant.precision_map`` says which parts are stored how: the one definition that both
+``edgenav export`` (each segment's manifest precision) and ``edgenav emulate --variant`` use.
 """
 
 from __future__ import annotations
@@ -11,11 +13,15 @@ from dataclasses import dataclass
 
 from edgenav.errors import EdgeNavError
 from orin_emu.formats import get_format
+from orin_emu.precision_map import PrecisionMap
 
 DECODER_LINEARS = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
 LORA = {"r": 64, "alpha": 16, "targets": ("q_proj", "v_proj")}  # the paper's adapters
 DEE_TAU = 0.75  # nats: the paper's calibrated threshold (recalibrate per trained model)
 STATIC_BUDGET = 0.6  # DeeR-VLA compute budget: mean decoder layers per step / depth
+# Exit heads every variant's LAM carries: after layers 6/12/18 (the paper's exits); the exit
+# policy decides whether a step leaves there.
+EXIT_LAYERS: tuple[int, ...] = (6, 12, 18)
 
 
 @dataclass(frozen=True)
@@ -29,6 +35,17 @@ class Variant:
     def precision(self) -> str:
         """The stored format orin_emu prices (``weights`` resolved in its format registry)."""
         return get_format(self.weights).name
+
+    @property
+    def precision_map(self) -> PrecisionMap:
+        """Decoder linears in ``precision``; vision towers, projectors, embeddings and the
+        heads FP16 (bitsandbytes' QLoRA recipe and GPTQ/INT8 PTQ keep them high-precision)."""
+        return PrecisionMap.quantized(self.precision)
+
+    @property
+    def exit_layers(self) -> tuple[int, ...]:
+        """Exit heads the variant's model carries (its export has them whatever the policy)."""
+        return EXIT_LAYERS
 
 
 VARIANTS: dict[str, Variant] = {

@@ -27,6 +27,7 @@ from tqdm import tqdm
 
 from edgenav.errors import EdgeNavError
 from edgenav.model.checkpoint import load_state, read_state
+from edgenav.model.exits import DEFAULT_EXIT_LAYERS
 from edgenav.model.lam import NavLAM, build_lam, random_observations
 from edgenav.model.policies import ExitPolicy, calibrate_static, make_policy
 from edgenav.model.variant_table import (  # the torch-free table, re-exported here
@@ -137,7 +138,7 @@ def build_variant(
     arch: str = "nano",
     checkpoint: str | None = None,
     calib: Batches | None = None,
-    exit_layers: Iterable[int] = (6, 12, 18),
+    exit_layers: Iterable[int] = DEFAULT_EXIT_LAYERS,
     seed: int = 0,
     lora_r: int = LORA["r"],
 ) -> NavLAM:
