@@ -41,6 +41,7 @@ def test_cli_choices_are_the_registries():
         "runtime": RUNTIMES.names(),
         "workload": WORKLOADS.names(),
         "nf4_kernel": NF4_KERNELS,
+        "variant": tuple(VARIANTS),
     }
 
 
