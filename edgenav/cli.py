@@ -29,6 +29,7 @@ EXIT_PIPE = 128 + signal.SIGPIPE  # what a shell reports for a process killed by
 # `edgenav env ...` does not pay for importing torch and onnx.
 COMMANDS: dict[str, str] = {
     "emulate": "emulate",
+    "compare": "compare",
     "calibrate": "calibrate",
     "env": "env",
     "export": "export",
