@@ -37,8 +37,8 @@ def _variant(args: argparse.Namespace):
                         ("--exit-layers", args.exit_layers)):  # fmt: skip
         if given:
             raise EdgeNavError(
-                f"--variant {name} fixes the precision map and the exits of an --arch; "
-                f"drop {flag} (an export already carries its variant's)"
+                f"--variant {name} sets the precision map and the exits of an --arch; it "
+                f"cannot be combined with {flag} (an export carries its variant's already)"
             )
     return get_variant(name)
 
