@@ -114,3 +114,11 @@ def test_bad_values_are_one_line_exit_2(capsys, arch, tmp_path, extra):
     assert code == 2 and out == ""
     assert len(err.strip().splitlines()) == 1 and "error" in err
     assert not (tmp_path / "x").exists()
+
+
+def test_exit_probs_reach_only_the_variants_that_exit(capsys, arch, tmp_path):
+    result = _compare(
+        capsys, arch, tmp_path / "r", "--variants", "fp16,edgenav-qe", "--exit-probs", "1,0,0"
+    )
+    depth = {r["config"]: r["mean_depth"] for r in result["rows"]}
+    assert depth == {"fp16": 20, "edgenav-qe": 6}

@@ -80,3 +80,9 @@ def test_variant_conflicts_are_one_line_exit_2(capsys, arch, extra):
 def test_variant_exits_run_with_exit_probs(capsys, arch):
     out = _emulate(capsys, "--arch", arch, "--variant", "edgenav-qe", "--exit-probs", "1,0,0")
     assert out["mean_exit_layer"] == EXIT_LAYERS[0]
+
+
+def test_a_full_depth_variant_refuses_exit_probs(capsys, arch):
+    argv = ["emulate", "--arch", arch, "--variant", "fp16", "--exit-probs", "1,0,0", *RUN]
+    assert main(argv) == 2
+    assert "no exit policy" in capsys.readouterr().err

@@ -4,8 +4,9 @@ The grid is variants (or precisions) x power modes x profiles; every cell is one
 emulate`` run (``emulate.run`` on the namespace emulate's own parser gives those settings, so a
 row equals the single command). Rows are sorted by p95 latency, with a verdict per budget given
 (``--p95-ms``, ``--memory-gb``, ``--energy-mj``); a configuration that does not fit in memory
-fails every budget. The results folder gets summary.csv, summary.json and plot.png (p95 vs
-peak memory, budget lines), each written atomically.
+fails every budget. ``--exit-probs`` reaches the variants with an exit policy only (the others
+run full depth, as ``mean_depth`` shows). The results folder gets summary.csv, summary.json
+and plot.png (p95 vs peak memory, budget lines), each written atomically.
 """
 
 from __future__ import annotations
@@ -84,6 +85,8 @@ def cell_args(args: argparse.Namespace, cell: Cell) -> argparse.Namespace:
     for key in (*PASSED, "arch", "onnx"):
         setattr(ns, key, getattr(args, key))
     ns.variant, ns.precision = cell.variant, cell.precision
+    if cell.variant and not get_variant(cell.variant).exit_layers:
+        ns.exit_probs = None  # --exit-probs is for the variants that exit; this one cannot
     ns.profile, ns.power_mode = cell.profile, cell.power_mode
     return ns
 
@@ -96,6 +99,7 @@ def _row(cell: Cell, summary: dict, budgets: dict[str, float]) -> dict:
         "power_mode": summary["inputs"]["power_mode"],
         "p95_ms": summary["latency_ms"]["p95"],
         "mean_ms": summary["latency_ms"]["mean"],
+        "mean_depth": summary["mean_exit_layer"],
         "peak_memory_gb": summary["peak_memory_gb"],
         "fits": mem["fits"],
         "energy_mj_per_step": summary["energy_mj_per_step"],

@@ -131,6 +131,11 @@ def run(args: argparse.Namespace) -> RunResult:
     exits = tuple(args.exit_layers or ())
     if _variant(args) and args.exit_probs:
         exits = _exit_layers(args)
+        if not exits:
+            raise EdgeNavError(
+                f"--variant {args.variant} has no exit policy (it runs full depth); "
+                "drop --exit-probs"
+            )
     if args.exit_probs and not exits:
         raise EdgeNavError("--exit-probs needs --exit-layers")
     profile = load_profile(args.profile)

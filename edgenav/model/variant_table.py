@@ -19,8 +19,8 @@ DECODER_LINEARS = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj
 LORA = {"r": 64, "alpha": 16, "targets": ("q_proj", "v_proj")}  # the paper's adapters
 DEE_TAU = 0.75  # nats: the paper's calibrated threshold (recalibrate per trained model)
 STATIC_BUDGET = 0.6  # DeeR-VLA compute budget: mean decoder layers per step / depth
-# Exit heads every variant's LAM carries: after layers 6/12/18 (the paper's exits); the exit
-# policy decides whether a step leaves there.
+# Exit heads every variant's LAM carries: after layers 6/12/18 (the paper's exits); a variant
+# with an exit policy may leave there.
 EXIT_LAYERS: tuple[int, ...] = (6, 12, 18)
 
 
@@ -44,8 +44,9 @@ class Variant:
 
     @property
     def exit_layers(self) -> tuple[int, ...]:
-        """Exit heads the variant's model carries (its export has them whatever the policy)."""
-        return EXIT_LAYERS
+        """Exits a step may leave at: none without an exit policy (its export carries the heads
+        but a full-depth variant never runs them)."""
+        return EXIT_LAYERS if self.exits != "none" else ()
 
 
 VARIANTS: dict[str, Variant] = {
