@@ -188,6 +188,8 @@ class RunResult:
             ("energy", f"{s['energy_mj_per_step']:.1f} mJ/step"),
             ("power", _power_text(s["power_w"], inp.get("power_mode"))),
         ]
+        if "parts" in inp:  # which parts are stored in which format
+            rows.insert(1, ("parts", ", ".join(f"{k} {v}" for k, v in inp["parts"].items())))
         if s["decode_tokens_per_s"] is not None:
             rows.append(
                 (
