@@ -96,7 +96,6 @@ def emulate_summary(
         )
     sim = {k: _checked(k, v, sim_fields[k]) for k, v in given.items() if k in sim_fields}
     wl = {k: _checked(k, v, workload_fields[k]) for k, v in given.items() if k in workload_fields}
-    wl.setdefault("steps", 200)
     cfg = SimConfig(profile=load_profile(profile), **sim)
     opts = WorkloadOptions(seed=cfg.seed, **wl)
     return run_workload(_load(model), workload, opts, cfg).summary()

@@ -68,11 +68,16 @@ class StepPlan:
         return int(self.step_routes.shape[0])
 
 
+# assumption: 100 steps price a run in about a second and give a stable p95 (1 in 20 steps
+# above it); the CLI's --steps and the pytest plugin both default to it, so their numbers agree.
+DEFAULT_STEPS = 100
+
+
 @dataclass(frozen=True)
 class WorkloadOptions:
     """What the CLI passes down (already range-checked by :func:`check_options`)."""
 
-    steps: int = 100
+    steps: int = DEFAULT_STEPS
     prompt_tokens: int | None = None
     new_tokens: int | None = None
     exit_layers: tuple[int, ...] = ()

@@ -17,7 +17,7 @@ from edgenav.commands.args import comma_list
 from edgenav.errors import EdgeNavError
 from orin_emu.formats import FORMATS
 from orin_emu.runtime import NF4_KERNELS, RUNTIMES
-from orin_emu.workload import WORKLOADS
+from orin_emu.workload import DEFAULT_STEPS, WORKLOADS
 
 if TYPE_CHECKING:
     from orin_emu.report import RunResult
@@ -160,7 +160,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workload", choices=WORKLOADS.names(), required=True)
     p.add_argument("--prompt-tokens", type=int, default=None)
     p.add_argument("--new-tokens", type=int, default=None)
-    p.add_argument("--steps", type=int, default=100)
+    p.add_argument("--steps", type=int, default=DEFAULT_STEPS, help="steps to emulate")
     depth = p.add_argument_group("variable depth (nav-step)")
     depth.add_argument("--exit-layers", type=_int_list, default=None, help="e.g. 6,12,18")
     depth.add_argument(

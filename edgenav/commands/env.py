@@ -3,9 +3,10 @@
     edgenav env generate --out DIR [--families apartment,house] [--scenes 3] [--episodes 50]
     edgenav env bench --agent oracle|random --episodes N [--split test] [--seed S]
                       [--data DIR] --json
-    edgenav env render --episode ID --out PATH [--agent oracle] [--data DIR]
+    edgenav env render --episode ID|INDEX --out PATH [--agent oracle] [--data DIR]
 
-Without ``--data``, bench and render use a default dataset generated once into the cache
+``--data`` (or ``--dataset``) is the folder ``env generate --out`` wrote. Without it, bench
+and render use a default dataset generated once into the cache
 (``$EDGENAV_CACHE`` or ``~/.cache/edgenav``), keyed by seed, so the same seed gives the same
 episodes and numbers.
 """
@@ -51,7 +52,11 @@ def register(sub) -> None:
 
     r = env_sub.add_parser("render", help="top-down map PNG + episode GIF")
     _common(r)
-    r.add_argument("--episode", required=True, help="episode_id in the split's file")
+    r.add_argument(
+        "--episode",
+        required=True,
+        help="episode id (e.g. test-apartment-000:3) or a plain index into the split",
+    )
     r.add_argument("--out", required=True, type=Path, help="PATH(.gif|.png): writes both")
     r.set_defaults(func=cmd_render)
 
@@ -60,7 +65,13 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--agent", choices=AGENTS, default="oracle")
     p.add_argument("--split", default="test", choices=("train", "val", "test"))
     p.add_argument("--seed", type=seed, default=0)
-    p.add_argument("--data", type=Path, default=None, help="dataset folder (from env generate)")
+    p.add_argument(
+        "--data",
+        "--dataset",
+        type=Path,
+        default=None,
+        help="dataset folder that `env generate --out` wrote (default: a cached one)",
+    )
 
 
 def _parse_scenes(text: str | None) -> dict[str, int] | None:
@@ -147,13 +158,34 @@ def cmd_bench(args) -> int:
     return 0
 
 
+def pick_episode(dataset, text: str):
+    """The episode ``--episode`` names: an id of the split's file, or a plain index into it
+    (README examples say ``--episode 3``; ids carry their scene, ``test-apartment-000:3``)."""
+    episodes = dataset.episodes
+    by_id = {ep.episode_id: ep for ep in episodes}
+    if text in by_id:
+        return by_id[text]
+    if text.isdigit():
+        if int(text) < len(episodes):
+            return episodes[int(text)]
+        raise EdgeNavError(
+            f"--episode {text}: {dataset.path} has {len(episodes)} episodes "
+            f"(index 0..{len(episodes) - 1})"
+        )
+    raise EdgeNavError(
+        f"--episode: no episode with id {text!r} in {dataset.path}; give an index "
+        f"0..{len(episodes) - 1} or an id like {episodes[0].episode_id!r} "
+        "(<split>-<family>-<scene>:<n>)"
+    )
+
+
 def cmd_render(args) -> int:
     from edgenav.env.viz import MapCanvas, episode_frames, save_map, save_video
 
     output_file(args.out)
     env = _load(args)
     agent = _agent(args.agent, env, args.seed)
-    obs, _ = env.reset(options={"episode": args.episode})
+    obs, _ = env.reset(options={"episode": pick_episode(env.dataset, args.episode)})
     agent.reset()
     sim = env.sim
     poses, rgbs, done = [(*sim.position, sim.yaw)], [obs["rgb"]], False
