@@ -8,28 +8,34 @@ Two ways in (the plugin loads through the ``pytest11`` entry point ``orin_budget
   after the test body passes, the plugin emulates the run and fails the test with one line per
   exceeded budget.
 
-``model`` is a segment folder / ``manifest.json`` (``edgenav export`` writes one) or an ONNX
-file. Budgets: ``mean_ms``, ``p50_ms``, ``p95_ms``, ``p99_ms``, ``max_ms``, ``peak_memory_gb``,
-``energy_mj_per_step``, each a finite number >= 0; other keywords are emulator options: the
-fields of ``SimConfig`` and ``WorkloadOptions`` (``options()``), each checked against its field's
-type (``thermal="no"`` is not a bool, ``exit_layers=6`` not a tuple of ints) with an error that
-names the key; ``runtime``, ``precision`` and ``workload`` take the names in their registries
-(``orin_emu.runtime.RUNTIMES``, ``orin_emu.formats.FORMATS``, ``orin_emu.workload.WORKLOADS``).
+The model is one keyword of ``orin_emu.sources.SOURCES``: ``model=`` a segment folder /
+``manifest.json`` / ONNX file (or the marker's first argument), and, with edgenav installed,
+``arch=`` a built-in architecture or HF config.json (with ``precision=``) or ``variant=`` an
+EdgeNav variant (``scale=``); relative paths resolve against the test file's folder. A
+``budgets*.toml`` file (schema: ``orin_emu.budgets``) becomes one test per ``[[budget]]``.
+A breach, a model that does not fit in the module's memory, and a bad option each fail with one
+line; a passing test records its figures with ``record_property`` (JUnit XML). Budgets:
+``mean_ms``, ``p50_ms``, ``p95_ms``, ``p99_ms``, ``max_ms``, ``peak_memory_gb``,
+``energy_mj_per_step`` (``orin_emu.budgets.BUDGET_KEYS``), each a finite number >= 0; other
+keywords are emulator options: the fields of ``SimConfig`` and ``WorkloadOptions``
+(``options()``), each checked against its field's type (``thermal="no"`` is not a bool,
+``exit_layers=6`` not a tuple of ints) with an error that names the key; ``runtime``,
+``precision`` and ``workload`` take the names in their registries (``orin_emu.runtime.RUNTIMES``,
+``orin_emu.formats.FORMATS``, ``orin_emu.workload.WORKLOADS``).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from pathlib import Path
 from typing import Any
 
 import pytest
 
+from orin_emu import budgets as B
 from orin_emu.errors import EmuError
-
-LATENCY_BUDGETS = ("mean", "p50", "p95", "p99", "max")
-OTHER_BUDGETS = ("peak_memory_gb", "energy_mj_per_step")
 
 
 def options() -> tuple[tuple[str, ...], tuple[str, ...]]:
@@ -80,49 +86,54 @@ def _load(model):
 
 
 def emulate_summary(
-    model, *, profile: str = "jetson-agx-orin-64gb", workload: str = "nav-step", **given
+    model=None,
+    *,
+    profile: str = "jetson-agx-orin-64gb",
+    workload: str = "nav-step",
+    base: str | Path = ".",
+    **given,
 ) -> dict:
-    """Emulate and return the summary dict; unknown option names are an EmuError."""
+    """Emulate and return the summary dict; a bad option is a one-line EmuError."""
     from orin_emu.profile import load_profile
     from orin_emu.sim import SimConfig, run_workload
+    from orin_emu.sources import keywords, resolve
     from orin_emu.workload import WorkloadOptions
 
+    if model is not None:
+        given["model"] = model
     sim_fields, workload_fields = _fields()
-    unknown = set(given) - set(sim_fields) - set(workload_fields)
+    unknown = set(given) - set(sim_fields) - set(workload_fields) - set(keywords())
     if unknown:
         raise EmuError(
             f"orin_emulate: unknown option(s) {sorted(unknown)}; allowed: "
-            f"{', '.join([*sim_fields, *workload_fields])}"
+            f"{', '.join([*keywords(), *sim_fields, *workload_fields])}"
         )
+    source, given = resolve(given, Path(base))
+    given = source.options | given
     sim = {k: _checked(k, v, sim_fields[k]) for k, v in given.items() if k in sim_fields}
     wl = {k: _checked(k, v, workload_fields[k]) for k, v in given.items() if k in workload_fields}
     cfg = SimConfig(profile=load_profile(profile), **sim)
     opts = WorkloadOptions(seed=cfg.seed, **wl)
-    return run_workload(_load(model), workload, opts, cfg).summary()
+    inputs = {"model": source.label, "profile": cfg.profile.name, "power_mode": cfg.mode.name,
+              "workload": workload, "steps": opts.steps}  # fmt: skip
+    return run_workload(_load(source.model), workload, opts, cfg, inputs=inputs).summary()
 
 
 def budget_failures(summary: dict, budgets: dict[str, float]) -> list[str]:
-    """One message per budget the run exceeds."""
-    failures = []
-    for key, limit in budgets.items():
-        got = summary["latency_ms"][key[:-3]] if key.endswith("_ms") else summary[key]
-        if got > limit:
-            failures.append(f"{key}: emulated {got:.3f} > budget {limit}")
-    return failures
+    """The run's one-line failure (a breach or "does not fit"), or nothing."""
+    line = B.failure(summary, budgets)
+    return [line] if line else []
 
 
-def _budget(key: str, value: Any) -> float:
-    if not _is(value, "float") or value < 0:
-        raise EmuError(f"orin_budget: {key}={value!r} must be a finite number >= 0")
-    return float(value)
-
-
-def _split(kwargs: dict) -> tuple[dict, dict]:
-    names = {f"{k}_ms" for k in LATENCY_BUDGETS} | set(OTHER_BUDGETS)
-    budgets = {k: _budget(k, v) for k, v in kwargs.items() if k in names}
-    if not budgets:
-        raise EmuError(f"orin_budget: give at least one budget of {', '.join(sorted(names))}")
-    return budgets, {k: v for k, v in kwargs.items() if k not in names}
+def check(item: pytest.Item, given: dict, base: Path) -> None:
+    """Emulate ``given`` (budgets + options), fail ``item`` in one line or record its figures."""
+    limits, options = B.split(given)
+    summary = emulate_summary(base=base, **options)
+    line = B.failure(summary, limits)
+    if line:
+        pytest.fail(f"orin_budget exceeded: {line}" if summary["memory"]["fits"] else line,
+                    pytrace=False)  # fmt: skip
+    item.user_properties.extend(B.properties(summary, limits))
 
 
 def pytest_configure(config: pytest.Config) -> None:
@@ -134,22 +145,54 @@ def pytest_configure(config: pytest.Config) -> None:
 
 
 @pytest.fixture
-def orin_emulate():
-    """``orin_emulate(model, profile=..., workload=..., **options) -> summary dict``."""
-    return emulate_summary
+def orin_emulate(request):
+    """``orin_emulate(model, profile=..., workload=..., **options) -> summary dict``; relative
+    paths resolve against the test file's folder."""
+    return functools.partial(emulate_summary, base=request.path.parent)
 
 
 @pytest.hookimpl(wrapper=True)
 def pytest_runtest_call(item: pytest.Item):
-    result = yield  # the test body raised: nothing to check
-    marker = item.get_closest_marker("orin_budget")
-    if marker is None:
+    try:
+        result = yield  # the test body raised: nothing to check
+        marker = item.get_closest_marker("orin_budget")
+        if marker is not None:
+            given = dict(marker.kwargs)
+            if marker.args:
+                given["model"] = marker.args[0]
+            check(item, given, item.path.parent)
         return result
-    budgets, options = _split(dict(marker.kwargs))
-    model = marker.args[0] if marker.args else options.pop("model", None)
-    if model is None:
-        raise EmuError("orin_budget: pass the model (segment folder, manifest or .onnx)")
-    failures = budget_failures(emulate_summary(model, **options), budgets)
-    if failures:
-        pytest.fail("orin_budget exceeded: " + "; ".join(failures), pytrace=False)
-    return result
+    except EmuError as err:  # a mistyped option or model: one line, not a traceback
+        pytest.fail(str(err), pytrace=False)
+
+
+class BudgetItem(pytest.Item):
+    def __init__(self, *, budget: B.Budget, **kwargs):
+        super().__init__(**kwargs)
+        self.budget = budget
+
+    def runtest(self) -> None:
+        try:
+            check(self, self.budget.given | self.budget.limits, self.budget.base)
+        except EmuError as err:
+            pytest.fail(f"{self.path.name} [[budget]] {self.name}: {err}", pytrace=False)
+
+    def reportinfo(self):
+        return self.path, None, f"budget {self.name}"
+
+
+class BudgetFile(pytest.File):
+    def collect(self):
+        try:
+            entries = B.load(self.path)
+        except EmuError as err:
+            raise self.CollectError(str(err)) from None
+        for budget in entries:
+            yield BudgetItem.from_parent(self, name=budget.name, budget=budget)
+
+
+def pytest_collect_file(file_path: Path, parent: pytest.Collector):
+    """``budgets*.toml`` files: one test per ``[[budget]]`` entry."""
+    if file_path.suffix == ".toml" and file_path.name.startswith("budgets"):
+        return BudgetFile.from_parent(parent, path=file_path)
+    return None

@@ -41,7 +41,7 @@ EXPORT_CODE = (
 )
 
 
-def _code_hash() -> str:
+def export_code_hash() -> str:
     h = hashlib.sha256()
     for rel in EXPORT_CODE:
         h.update((ROOT / rel).read_bytes())
@@ -55,7 +55,7 @@ def export_dir(emu: EmuSpec, spec: EvalSpec, lora_r: int) -> Path:
         "arch": emu.arch,
         "weights": v.weights,
         "adapters": v.adapters,
-        "code": _code_hash(),
+        "code": export_code_hash(),
         "lora_r": lora_r if v.adapters == "lora" else None,
         "weights_of": spec.checkpoint_id if emu.arch == NANO else None,
     }

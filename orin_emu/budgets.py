@@ -1,0 +1,116 @@
+"""Latency / memory / energy budgets of emulated runs: checked by the pytest plugin (markers and
+``budgets*.toml`` files) and by ``edgenav check`` with the same code, so both give one verdict.
+
+A budgets file is TOML with one ``[[budget]]`` table per check::
+
+    [[budget]]
+    name = "qe-agx32"                  # optional: the test id (default: budget-<n>)
+    variant = "edgenav-qe"             # the model: model= (path), arch= or variant= (+ scale=)
+    profile = "jetson-agx-orin-32gb"   # default jetson-agx-orin-64gb
+    power_mode = "MAXN"                # optional: the profile's default mode
+    workload = "nav-step"              # default nav-step
+    steps = 20                         # any emulator option (SimConfig / WorkloadOptions field)
+    p95_ms = 120.0                     # budgets: mean/p50/p95/p99/max_ms, peak_memory_gb,
+    peak_memory_gb = 7.0               #   energy_mj_per_step (at least one)
+    note = "today's 101 ms + 15%"      # optional free text (where the numbers come from)
+
+Relative paths (``model=``, an ``arch=`` config.json) resolve against the file's folder.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from orin_emu.errors import EmuError
+
+LATENCY_BUDGETS = ("mean", "p50", "p95", "p99", "max")
+OTHER_BUDGETS = ("peak_memory_gb", "energy_mj_per_step")
+BUDGET_KEYS = (*(f"{k}_ms" for k in LATENCY_BUDGETS), *OTHER_BUDGETS)
+TEXT_KEYS = ("name", "note")  # a budgets-file entry's own keys, not passed to the emulator
+
+
+@dataclass(frozen=True)
+class Budget:
+    """One check: its id, the emulator's keywords (model source included), the limits."""
+
+    name: str
+    given: dict
+    limits: dict[str, float]
+    base: Path
+
+
+def limit(key: str, value: Any) -> float:
+    ok = isinstance(value, int | float) and not isinstance(value, bool)
+    if not ok or not math.isfinite(value) or value < 0:
+        raise EmuError(f"orin_budget: {key}={value!r} must be a finite number >= 0")
+    return float(value)
+
+
+def split(kwargs: dict) -> tuple[dict[str, float], dict]:
+    """(budgets, everything else); at least one budget."""
+    limits = {k: limit(k, v) for k, v in kwargs.items() if k in BUDGET_KEYS}
+    if not limits:
+        raise EmuError(f"orin_budget: give at least one budget of {', '.join(BUDGET_KEYS)}")
+    return limits, {k: v for k, v in kwargs.items() if k not in BUDGET_KEYS}
+
+
+def load(path: str | Path) -> list[Budget]:
+    """The ``[[budget]]`` entries of a budgets file; a malformed one is a one-line EmuError."""
+    path = Path(path)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as err:
+        raise EmuError(f"{path}: {err}") from None
+    entries = raw.get("budget")
+    if set(raw) - {"budget"} or not isinstance(entries, list) or not entries:
+        raise EmuError(f"{path}: expected [[budget]] tables only (see orin_emu.budgets)")
+    return [_entry(path, i, e) for i, e in enumerate(entries)]
+
+
+def _entry(path: Path, i: int, entry: dict) -> Budget:
+    name = entry.get("name", f"budget-{i}")
+    try:
+        limits, given = split({k: v for k, v in entry.items() if k not in TEXT_KEYS})
+    except EmuError as err:
+        raise EmuError(f"{path} [[budget]] {name}: {err}") from None
+    return Budget(str(name), given, limits, path.parent)
+
+
+def context(summary: dict) -> str:
+    """Model, profile, power mode and workload of a run, for one-line messages."""
+    i = summary["inputs"]
+    return (
+        f"model {i['model']}, profile {i['profile']}, power mode {i['power_mode']}, "
+        f"workload {i['workload']}"
+    )
+
+
+def measured(summary: dict, key: str) -> float:
+    return summary["latency_ms"][key[:-3]] if key.endswith("_ms") else summary[key]
+
+
+def failure(summary: dict, limits: dict[str, float]) -> str | None:
+    """One line when the run breaks a budget or does not fit in the module's memory."""
+    mem = summary["memory"]
+    if not mem["fits"]:
+        return (
+            f"does not fit: peak memory {mem['peak_memory_gb']:.2f} GB > "
+            f"{mem['available_gb']:.2f} GB available ({context(summary)})"
+        )
+    over = [
+        f"{k}: emulated {measured(summary, k):.3f} > budget {v:g}"
+        for k, v in limits.items()
+        if measured(summary, k) > v
+    ]
+    return f"{'; '.join(over)} ({context(summary)})" if over else None
+
+
+def properties(summary: dict, limits: dict[str, float]) -> list[tuple[str, Any]]:
+    """The run's figures as (name, value) pairs, for JUnit XML properties and tables."""
+    figures = [(k, round(measured(summary, k), 6)) for k in BUDGET_KEYS]
+    figures += [(f"budget_{k}", v) for k, v in limits.items()]
+    return figures + [(k, summary["inputs"][k]) for k in ("model", "profile", "power_mode")]
