@@ -36,6 +36,7 @@ COMMANDS: dict[str, str] = {
     "eval": "eval",
     "profile": "profile",
     "sweep": "sweep",
+    "check": "check",
 }
 
 

@@ -19,6 +19,7 @@ Relative paths (``model=``, an ``arch=`` config.json) resolve against the file's
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import tomllib
 from dataclasses import dataclass
@@ -41,6 +42,93 @@ class Budget:
     given: dict
     limits: dict[str, float]
     base: Path
+
+
+def options() -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """(simulator options, workload options): the configs' own fields, so none is missed."""
+    sim, workload = _fields()
+    return tuple(sim), tuple(workload)
+
+
+def _fields() -> tuple[dict[str, str], dict[str, str]]:
+    """Option name -> its field's annotation, for the simulator and the workload options."""
+    from orin_emu.sim import SimConfig
+    from orin_emu.workload import WorkloadOptions
+
+    sim = {f.name: str(f.type) for f in dataclasses.fields(SimConfig) if f.name != "profile"}
+    workload = {f.name: str(f.type) for f in dataclasses.fields(WorkloadOptions)}
+    del workload["seed"]  # the simulator's seed drives both
+    return sim, workload
+
+
+def _is(value: Any, kind: str) -> bool:
+    """Does ``value`` fit one alternative of a field annotation (``int``, ``tuple[int, ...]``)?"""
+    if kind.startswith("tuple["):
+        item = kind[len("tuple[") :].split(",")[0]
+        return isinstance(value, list | tuple) and all(_is(v, item) for v in value)
+    if kind == "None":
+        return value is None
+    if kind == "bool" or isinstance(value, bool):
+        return kind == "bool" and isinstance(value, bool)
+    if kind in ("int", "float"):
+        number = isinstance(value, int) or (kind == "float" and isinstance(value, float))
+        return number and math.isfinite(value)
+    return type(value).__name__ == kind  # str, or a registry entry (Runtime, WeightFormat)
+
+
+def _checked(name: str, value: Any, annotation: str) -> Any:
+    if not any(_is(value, kind) for kind in annotation.replace(" ", "").split("|")):
+        raise EmuError(f"orin_emulate: {name}={value!r} is not a {annotation}")
+    return tuple(value) if isinstance(value, list) else value
+
+
+def _load(model):
+    if not isinstance(model, str | Path):
+        return model  # already a SegmentedModel (or anything with its interface)
+    from orin_emu.segments import SegmentedModel
+
+    path = Path(model)
+    return SegmentedModel.from_onnx(path) if path.suffix == ".onnx" else SegmentedModel.load(path)
+
+
+def emulate_summary(
+    model=None,
+    *,
+    profile: str = "jetson-agx-orin-64gb",
+    workload: str = "nav-step",
+    base: str | Path = ".",
+    **given,
+) -> dict:
+    """Emulate and return the summary dict; a bad option is a one-line EmuError."""
+    from orin_emu.profile import load_profile
+    from orin_emu.sim import SimConfig, run_workload
+    from orin_emu.sources import keywords, resolve
+    from orin_emu.workload import WorkloadOptions
+
+    if model is not None:
+        given["model"] = model
+    sim_fields, workload_fields = _fields()
+    unknown = set(given) - set(sim_fields) - set(workload_fields) - set(keywords())
+    if unknown:
+        raise EmuError(
+            f"orin_emulate: unknown option(s) {sorted(unknown)}; allowed: "
+            f"{', '.join([*keywords(), *sim_fields, *workload_fields])}"
+        )
+    source, given = resolve(given, Path(base))
+    given = source.options | given
+    sim = {k: _checked(k, v, sim_fields[k]) for k, v in given.items() if k in sim_fields}
+    wl = {k: _checked(k, v, workload_fields[k]) for k, v in given.items() if k in workload_fields}
+    cfg = SimConfig(profile=load_profile(profile), **sim)
+    opts = WorkloadOptions(seed=cfg.seed, **wl)
+    inputs = {"model": source.label, "profile": cfg.profile.name, "power_mode": cfg.mode.name,
+              "workload": workload, "steps": opts.steps}  # fmt: skip
+    return run_workload(_load(source.model), workload, opts, cfg, inputs=inputs).summary()
+
+
+def run(budget: Budget) -> tuple[dict, str | None]:
+    """Emulate one budget: (the run's summary, its one-line failure or None)."""
+    summary = emulate_summary(base=budget.base, **budget.given)
+    return summary, failure(summary, budget.limits)
 
 
 def limit(key: str, value: Any) -> float:
