@@ -70,9 +70,10 @@ def orin_emulate(request):
 
 @pytest.hookimpl(wrapper=True)
 def pytest_runtest_call(item: pytest.Item):
+    marker = item.get_closest_marker("orin_budget")
+    ours = marker is not None or "orin_emulate" in getattr(item, "fixturenames", ())
     try:
         result = yield  # the test body raised: nothing to check
-        marker = item.get_closest_marker("orin_budget")
         if marker is not None:
             given = dict(marker.kwargs)
             if marker.args:
@@ -80,6 +81,8 @@ def pytest_runtest_call(item: pytest.Item):
             check(item, given, item.path.parent)
         return result
     except EmuError as err:  # a mistyped option or model: one line, not a traceback
+        if not ours:
+            raise  # another test's own EmuError keeps its traceback
         raise pytest.fail.Exception(str(err), pytrace=False) from None
 
 

@@ -146,9 +146,14 @@ def test_two_models():
 
 def test_fixture(orin_emulate):
     orin_emulate(arch="nano", profile="jetson-orin-nano-9gb", {NANO})
+
+def test_not_ours():
+    from orin_emu.errors import EmuError
+    raise EmuError("a test of its own")
 """)
     result = pytester.runpytest("-p", "no:cacheprovider")
-    result.assert_outcomes(failed=4)
+    result.assert_outcomes(failed=5)
+    assert len(failure_lines(result, "test_not_ours")) > 1  # keeps its traceback
     lines = {t: failure_lines(result, t) for t in ("test_option", "test_precision",
                                                     "test_two_models", "test_fixture")}  # fmt: skip
     assert all(len(v) == 1 for v in lines.values()), lines

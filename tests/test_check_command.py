@@ -69,3 +69,16 @@ def test_bad_input_exits_2_in_one_line(tmp_path, capsys):
         assert match in err and err.count("\n") == 1, err
     assert main(["check", str(tmp_path / "missing.toml")]) == 2
     assert "missing.toml" in capsys.readouterr().err
+
+
+def test_the_project_budgets_cover_every_shipped_variant():
+    """tests/budgets.toml (run by the plugin as tests) holds each variant on AGX Orin 32GB."""
+    from pathlib import Path
+
+    from edgenav.model.variant_table import VARIANTS
+    from orin_emu.budgets import load
+
+    entries = load(Path(__file__).with_name("budgets.toml"))
+    assert sorted(b.given["variant"] for b in entries) == sorted(VARIANTS)
+    assert {b.given["profile"] for b in entries} == {"jetson-agx-orin-32gb"}
+    assert all(set(b.limits) == {"p95_ms", "peak_memory_gb"} for b in entries)
