@@ -102,7 +102,7 @@ def emulate_summary(
     """Emulate and return the summary dict; a bad option is a one-line EmuError."""
     from orin_emu.profile import load_profile
     from orin_emu.sim import SimConfig, run_workload
-    from orin_emu.sources import keywords, resolve
+    from orin_emu.sources import in_base, keywords, resolve
     from orin_emu.workload import WorkloadOptions
 
     if model is not None:
@@ -116,6 +116,10 @@ def emulate_summary(
         )
     source, given = resolve(given, Path(base))
     given = source.options | given
+    if str(profile).endswith(".toml"):  # a profile file, like the model, from the test's folder
+        profile = str(in_base(profile, Path(base)))
+    if isinstance(given.get("depth_trace"), str | Path):
+        given["depth_trace"] = str(in_base(given["depth_trace"], Path(base)))
     sim = {k: _checked(k, v, sim_fields[k]) for k, v in given.items() if k in sim_fields}
     wl = {k: _checked(k, v, workload_fields[k]) for k, v in given.items() if k in workload_fields}
     cfg = SimConfig(profile=load_profile(profile), **sim)

@@ -19,6 +19,7 @@ from orin_emu.workload import DEFAULT_STEPS
 pytest_plugins = ["pytester"]
 
 CONFIGS = Path(edgenav.emu_sources.__file__).parent / "configs"
+PROFILES = Path(__file__).resolve().parents[1] / "profiles"
 NANO = 'precision="nf4", steps=3, thermal=False'
 # Llama-2-70B in FP16 holds 138 GB of weights: no Orin module has that memory
 HUGE = 'arch="llama-2-70b", precision="fp16", workload="llm-decode", new_tokens=2, steps=2'
@@ -48,8 +49,13 @@ def test_arch_name_config_and_relative_paths(pytester):
     """Old plugin: arch= was an unknown option and paths were taken from the cwd."""
     sub = pytester.mkdir("sub")
     shutil.copy(CONFIGS / "nano.json", sub / "mine.json")
+    shutil.copy(PROFILES / "jetson-orin-nano-8gb.toml", sub / "my-module.toml")
     (sub / "test_models.py").write_text(f"""
 import pytest
+
+@pytest.mark.orin_budget(arch="mine.json", profile="my-module.toml", p95_ms=10_000, {NANO})
+def test_profile_file_next_to_the_test():
+    pass
 
 @pytest.mark.orin_budget(arch="nano", p95_ms=10_000, {NANO})
 def test_builtin():
@@ -63,7 +69,7 @@ def test_fixture_resolves_from_the_test_folder(orin_emulate):
     s = orin_emulate(arch="mine.json", {NANO})
     assert s["inputs"]["model"] == "mine.json" and s["steps"] == 3
 """)
-    pytester.runpytest("sub", "-p", "no:cacheprovider").assert_outcomes(passed=3)
+    pytester.runpytest("sub", "-p", "no:cacheprovider").assert_outcomes(passed=4)
 
 
 def test_variant_by_name_through_the_entry_point(pytester):
