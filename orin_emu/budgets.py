@@ -155,7 +155,9 @@ def load(path: str | Path) -> list[Budget]:
     path = Path(path)
     try:
         raw = tomllib.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as err:
+    except OSError as err:
+        raise EmuError(f"{path}: {err.strerror or err}") from None
+    except (UnicodeDecodeError, tomllib.TOMLDecodeError) as err:
         raise EmuError(f"{path}: {err}") from None
     entries = raw.get("budget")
     if set(raw) - {"budget"} or not isinstance(entries, list) or not entries:

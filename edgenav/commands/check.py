@@ -72,7 +72,8 @@ def register(sub) -> None:
     p = sub.add_parser(
         "check",
         help="check a budgets TOML file (latency/memory/energy) on emulated Jetsons",
-        description=__doc__.split("\n\n")[0],
+        description="Check a budgets TOML file (the one the pytest plugin runs as tests) "
+        "outside pytest: one table row per [[budget]] (schema: orin_emu.budgets).",
         epilog="example: edgenav check tests/budgets.toml   (exit 0 ok, 1 a breach, 2 bad input)",
     )
     p.add_argument("budgets", help="TOML file of [[budget]] tables (schema: orin_emu.budgets)")
