@@ -38,6 +38,7 @@ COMMANDS: dict[str, str] = {
     "eval": "eval",
     "profile": "profile",
     "sweep": "sweep",
+    "check": "check",
 }
 
 

@@ -18,7 +18,7 @@ from edgenav.errors import EdgeNavError
 from edgenav.model.variant_table import VARIANTS, get_variant
 from orin_emu.formats import FORMATS
 from orin_emu.runtime import NF4_KERNELS, RUNTIMES
-from orin_emu.workload import WORKLOADS
+from orin_emu.workload import DEFAULT_STEPS, WORKLOADS
 
 if TYPE_CHECKING:
     from orin_emu.breakdown import StepBreakdown
@@ -371,7 +371,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         help="tokens decoded per step (llm-decode; default: the workload's)",
     )
-    p.add_argument("--steps", type=int, default=100, help="steps to emulate (default: %(default)s)")
+    p.add_argument(
+        "--steps", type=int, default=DEFAULT_STEPS, help="steps to emulate (default: %(default)s)"
+    )
     depth = p.add_argument_group("variable depth (nav-step)")
     depth.add_argument(
         "--exit-layers",
