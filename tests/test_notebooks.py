@@ -172,3 +172,8 @@ def test_reproduce_the_paper(run_notebook):
     assert s["paper_ms"] == {v: paper.TABLE1[v][1] for v in PAPER_VARIANTS}
     assert (folder / "report.html").is_file()
     assert _figures(nb) == 2  # ours beside the paper, latency CDF
+    written_at = (folder / "summary.csv").stat().st_mtime_ns
+    given = PAPER_PARAMS.replace("RESULTS = None", f"RESULTS = {str(folder)!r}")
+    _, again, _ = run_notebook("reproduce_the_paper.ipynb", given)
+    assert again["folder"] == s["folder"] and again["rows"] == s["rows"]
+    assert (folder / "summary.csv").stat().st_mtime_ns == written_at  # read, not run again
