@@ -16,7 +16,9 @@ from edgenav.profile.spec import DEFAULT_SEEDS, TARGET_ARCH, TARGET_PROFILE, Emu
 from edgenav.profile.summary import Budget
 from orin_emu.runtime import NF4_KERNELS, RUNTIMES
 
-DEFAULT_EPISODES = 40  # per seed, two units a variant: `edgenav profile` in < 10 min on 2 cores
+# per seed, one unit a variant: `edgenav profile --json` took 5.6 min here (retrained LAM, 7B
+# exports already cached; at 40 it would be ~11 min, most episodes still run all 500 steps)
+DEFAULT_EPISODES = 20
 DEFAULT_WORKERS = min(2, os.cpu_count() or 1)  # this machine's two cores
 MAX_EPISODES = 1000  # the paper's count
 ARCHS = (TARGET_ARCH, "nano")  # the export scales: weightless 7B, the trained nano
