@@ -7,12 +7,11 @@ export --variant`` does, at ``scale=`` openvla-7b unless given). Loaded through 
 
 from __future__ import annotations
 
-import os
-import shutil
-import tempfile
+import hashlib
 from pathlib import Path
 
 from edgenav.errors import EdgeNavError
+from orin_emu.atomic import atomic_dir
 from orin_emu.errors import EmuError
 from orin_emu.sources import SOURCES, ModelSource, Resolved, in_base
 
@@ -37,25 +36,21 @@ def variant_export(variant: str, scale: str) -> Path:
     """The variant's export (``edgenav export --variant``), cached under
     ``$EDGENAV_CACHE/variants`` by what decides its graphs; built in a temp folder and renamed
     into place, so a killed export is never found half-written."""
-    from edgenav.model.variant_table import get_variant
+    from edgenav.model.exit_mix import measured_exit_mix
+    from edgenav.model.variant_table import EXIT_LAYERS, get_variant
     from edgenav.paths import cache_dir
     from edgenav.profile.pricing import export_code_hash
 
-    v = get_variant(variant)
-    out = cache_dir("variants") / f"{scale}-{v.weights}-{v.adapters}-{export_code_hash()}"
+    get_variant(variant)  # a one-line error for an unknown name
+    mix = measured_exit_mix(variant, EXIT_LAYERS)  # the export's default depth is part of it
+    tag = hashlib.sha256(repr(mix).encode()).hexdigest()[:8]
+    out = cache_dir("variants") / f"{scale}-{variant}-{export_code_hash()}-{tag}"
     if (out / "manifest.json").is_file():
         return out
     from edgenav.model.export import export_variant
 
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
+    with atomic_dir(out, "manifest.json") as tmp:
         export_variant(variant, scale, tmp)
-        os.rename(tmp, out)
-    except OSError:
-        if not (out / "manifest.json").is_file():
-            raise
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     return out
 
 

@@ -8,6 +8,7 @@ from pathlib import Path
 
 from edgenav.errors import EdgeNavError
 
+SHIPPED_LAM = Path(__file__).resolve().parent / "data" / "lam"  # the trained LAM edgenav ships
 NAME_LIMIT = 64  # characters of a name kept in a file name (the content hash follows it)
 _UNSAFE = re.compile(r"[^A-Za-z0-9._-]+")
 

@@ -113,3 +113,21 @@ def atomic_write(path: str | Path, data: str | bytes, **temp_name) -> Path:
     with atomic_path(path, **temp_name) as tmp:
         tmp.write_bytes(data.encode() if isinstance(data, str) else data)
     return path
+
+
+@contextmanager
+def atomic_dir(out: Path, marker: str) -> Iterator[Path]:
+    """A temp folder beside ``out``, renamed onto it when the block ends without error: a killed
+    or failed writer never leaves a half-written ``out``. A concurrent writer that got there
+    first (``out/marker`` exists) wins the race; this one's copy is dropped."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        yield tmp
+        try:
+            os.rename(tmp, out)
+        except OSError:
+            if not (out / marker).is_file():
+                raise
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)

@@ -86,7 +86,7 @@ ROLES = {
 _SEGMENT_KEYS = ("name", "role", "onnx", "layers", "after_layer", "precision",
                  "shares_weights_with", "params")  # fmt: skip
 _MANIFEST_KEYS = ("format", "model", "variant", "precision", "num_layers", "exit_layers",
-                  "tokens", "segments", "graphs")  # fmt: skip
+                  "exit_mix", "tokens", "segments", "graphs")  # fmt: skip
 MANIFEST = "manifest.json"
 _SHA256 = re.compile(r"[0-9a-f]{64}")
 
@@ -120,6 +120,36 @@ class SegmentSpec:
 
 
 @dataclass(frozen=True)
+class ExitMix:
+    """How often a step leaves at each exit layer, as measured for the model that was exported
+    (``probs[i]`` for ``exit_layers[i]``; the rest run full depth), and where it was measured.
+    nav-step uses it when the caller gives no exit mix, so an exported early-exit variant is
+    not priced at full depth by default."""
+
+    probs: tuple[float, ...]
+    source: str
+
+    def to_json(self) -> dict[str, Any]:
+        return {"probs": list(self.probs), "source": self.source}
+
+    @classmethod
+    def parse(cls, value: Any, exits: tuple[int, ...], where: str) -> ExitMix | None:
+        """``{"probs": [one per exit layer], "source": "..."}``, each in [0, 1], sum <= 1."""
+        if value is None:
+            return None
+        probs = value.get("probs") if isinstance(value, dict) else None
+        ok = isinstance(probs, list) and all(
+            isinstance(p, int | float) and not isinstance(p, bool) and 0.0 <= p <= 1.0
+            for p in probs
+        )
+        if not ok or len(probs) != len(exits) or sum(probs) > 1.0 + 1e-9:
+            raise EmuError(
+                f"{where}: needs probs, one in [0, 1] per exit layer {list(exits)}, summing to <= 1"
+            )
+        return cls(tuple(float(p) for p in probs), str(value.get("source", "not stated")))
+
+
+@dataclass(frozen=True)
 class Manifest:
     """A validated manifest.json (see the module docstring)."""
 
@@ -129,6 +159,7 @@ class Manifest:
     variant: str = ""
     precision: str | None = None
     exit_layers: tuple[int, ...] = ()
+    exit_mix: ExitMix | None = None
     tokens: dict[str, int] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
     graphs: dict[str, str] = field(default_factory=dict)  # graph file -> SHA-256 (hex)
@@ -194,6 +225,7 @@ class Manifest:
             variant=str(m.get("variant", "")),
             precision=m.get("precision"),
             exit_layers=exits,
+            exit_mix=ExitMix.parse(m.get("exit_mix"), exits, f"{where}: exit_mix"),
             tokens=dict(tokens),
             extra={k: v for k, v in m.items() if k not in _MANIFEST_KEYS},
             graphs=graphs,
@@ -208,6 +240,7 @@ class Manifest:
             "precision": self.precision,
             "num_layers": self.num_layers,
             "exit_layers": list(self.exit_layers),
+            **({"exit_mix": self.exit_mix.to_json()} if self.exit_mix else {}),
             "tokens": dict(self.tokens),
             "segments": [s.to_json() for s in self.segments],
             **self.extra,

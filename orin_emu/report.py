@@ -65,6 +65,7 @@ class RunResult:
     duration_s: float = 0.0  # emulated time of the whole run
     thermal_tau_s: float | None = None  # the thermal model's slow time constant (None: off)
     breakdown: StepBreakdown | None = None  # one full-depth step kernel by kernel, on request
+    depth_source: str = ""  # where nav-step's exit depths came from ("" for other workloads)
 
     @property
     def latency_s(self) -> np.ndarray:
@@ -145,6 +146,7 @@ class RunResult:
             "prefill_tokens_per_s": self._rate(self.prefill_tokens, m.prefill),
             "exit_ratio": self.exit_ratio,
             "mean_exit_layer": layers / m.steps,
+            "depth_source": self.depth_source or None,
             "memory": self.memory.to_dict(),
             "steps": m.steps,
             "cpu_load_measured": self.bg_on_fraction,
@@ -207,6 +209,8 @@ class RunResult:
                     f"mean depth {s['mean_exit_layer']:.1f}",
                 )
             )
+        if self.depth_source:
+            rows.append(("depth", self.depth_source))
         if temps:
             rows.append(
                 ("temperature", f"{temps[0]:.1f} -> {temps[-1]:.1f} C (max {max(temps):.1f})")

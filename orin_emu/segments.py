@@ -22,7 +22,7 @@ from orin_emu.errors import EmuError
 from orin_emu.formats import WeightFormat, get_format
 from orin_emu.ir import Kernel, OpNode
 from orin_emu.lowering import lower, reprice_weights
-from orin_emu.manifest import Manifest, SegmentSpec
+from orin_emu.manifest import ExitMix, Manifest, SegmentSpec
 from orin_emu.onnx_trace import stored_weight_bytes, trace_onnx
 from orin_emu.runtime import FP16_ROLES, Runtime
 
@@ -64,6 +64,12 @@ class SegmentedModel:
         """The same graphs with every segment stored as ``precisions`` says (what an exporter
         writing that map into manifest.json gives)."""
         return SegmentedModel(precisions.apply(self.manifest), self.root, self.cache)
+
+    def with_exit_mix(self, mix: ExitMix | None) -> SegmentedModel:
+        """The same graphs with ``mix`` as the default exit mix (what an exporter writing it
+        into manifest.json gives)."""
+        manifest = dataclasses.replace(self.manifest, exit_mix=mix)
+        return SegmentedModel(manifest, self.root, self.cache)
 
     def formats(
         self, precision: WeightFormat | None = None, runtime: Runtime | None = None

@@ -480,6 +480,7 @@ def emulate(
         duration_s=sim.env.now,
         thermal_tau_s=sim.thermal.rc.time_constants_s[1] if sim.thermal else None,
         breakdown=step_breakdown(sim.pricer, plan, sim.cap_mhz) if breakdown else None,
+        depth_source=plan.meta.get("depth_source", ""),
     )
     if trace_out:
         meta = {

@@ -172,8 +172,10 @@ def _routes_for_depths(
     return np.fromiter((lookup[int(d)] for d in depths), dtype=np.int64, count=len(depths))
 
 
-def _nav_routes(model, opts: WorkloadOptions) -> tuple[tuple[int, ...], np.ndarray]:
-    """Exit layers and per-step route indices from --exit-probs or --depth-trace."""
+def _nav_routes(model, opts: WorkloadOptions) -> tuple[tuple[int, ...], np.ndarray, str]:
+    """Exit layers, per-step route indices and where the depths came from: --depth-trace,
+    --exit-probs, else the exit mix measured for the exported model (its manifest's), else
+    full depth."""
     num_layers = model.manifest.num_layers
     if opts.depth_trace:
         depths = read_depth_trace(opts.depth_trace, num_layers)
@@ -182,13 +184,19 @@ def _nav_routes(model, opts: WorkloadOptions) -> tuple[tuple[int, ...], np.ndarr
         )
         reps = -(-opts.steps // len(depths))  # repeat the trace in order when --steps is longer
         depths = np.tile(depths, reps)[: opts.steps]
-        return exits, _routes_for_depths(depths, exits, num_layers, opts.depth_trace)
-    exits = tuple(opts.exit_layers)
-    probs = np.asarray(opts.exit_probs, dtype=np.float64)
-    full = 1.0 - probs.sum()
+        routes = _routes_for_depths(depths, exits, num_layers, opts.depth_trace)
+        return exits, routes, f"depth trace {opts.depth_trace}"
+    exits, probs, source = tuple(opts.exit_layers), opts.exit_probs, "--exit-probs"
+    mix = model.manifest.exit_mix
+    if not exits and mix is not None:
+        exits, probs, source = model.manifest.exit_layers, mix.probs, f"measured ({mix.source})"
+    elif not exits:
+        source = "full depth (no exit mix given)"
+    p = np.asarray(probs, dtype=np.float64)
+    full = 1.0 - p.sum()
     rng = np.random.default_rng([opts.seed, 1])  # its own stream: depth draws don't move noise
-    routes = rng.choice(len(exits) + 1, size=opts.steps, p=np.append(probs, max(full, 0.0)))
-    return exits, routes.astype(np.int64)
+    routes = rng.choice(len(exits) + 1, size=opts.steps, p=np.append(p, max(full, 0.0)))
+    return exits, routes.astype(np.int64), source
 
 
 def _frame_passes(model, vision: int, prompt: int) -> tuple[Pass, ...]:
@@ -203,7 +211,7 @@ def _prefix_routes(n_chunks: int) -> tuple[tuple[int, ...], ...]:
 def nav_step(model, opts: WorkloadOptions, token_us: float = 0.0) -> StepPlan:
     """One frame -> vision -> prefill up to the exit layer -> the exit heads passed -> action."""
     del token_us  # one action from a head, no token decoding
-    exits, step_routes = _nav_routes(model, opts)
+    exits, step_routes, depth_source = _nav_routes(model, opts)
     vision = _tokens(model, "vision", 0)
     prompt = opts.prompt_tokens or _tokens(model, "prompt", DEFAULT_PROMPT_TOKENS)
     seq = vision + prompt
@@ -227,7 +235,7 @@ def nav_step(model, opts: WorkloadOptions, token_us: float = 0.0) -> StepPlan:
         (*exits, depth),
         step_routes,
         exits,
-        {"seq": seq, "prompt": prompt},
+        {"seq": seq, "prompt": prompt, "depth_source": depth_source},
     )
 
 

@@ -121,3 +121,30 @@ def test_a_fresh_lam_is_not_the_trained_one(tiny):
     lam, _, _ = tiny
     fresh = build_lam("nano", seed=0)
     assert not torch.equal(fresh.final_head.fc2.weight, lam.final_head.fc2.weight)
+
+
+def test_exit_mix_counts_where_each_exit_variant_leaves(tiny, tmp_path):
+    """measure_exit_mix: per exit variant, the share of val steps leaving at each exit layer,
+    from the variant's own policy (a gate that always passes leaves at the first head)."""
+    from edgenav.model.exits import MAX_ENTROPY
+    from edgenav.model.policies import EntropyExit
+    from edgenav.train.calibrate import measure_exit_mix
+
+    lam = tiny[0].eval()
+
+    class Trained:
+        meta = {"exit_layers": list(lam.exit_layers)}
+
+        def model(self, name):
+            return lam
+
+        def policy(self, name):
+            return EntropyExit(MAX_ENTROPY) if name == "edgenav-qe" else make_policy("none")
+
+    pipe = Pipeline(plan(), tmp_path / "out", tmp_path / "work")
+    val = pipe._benchmark("val")
+    mix = measure_exit_mix(Trained(), val, val.episodes[:2], num_envs=2)
+    assert set(mix) == {"deer-vla", "edgenav-qe", "only-dee"}
+    assert mix["edgenav-qe"]["probs"] == [1.0, 0.0, 0.0]
+    assert mix["deer-vla"]["probs"] == [0.0, 0.0, 0.0]
+    assert "2 val episodes" in mix["edgenav-qe"]["source"]

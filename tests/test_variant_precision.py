@@ -54,6 +54,31 @@ def test_arch_route_and_export_route_agree(capsys, arch, variant, tmp_path):
     assert by_arch["inputs"]["parts"]["vision towers + projectors"] == "fp16"
 
 
+@pytest.mark.parametrize("variant", list(VARIANTS))
+def test_default_depth_is_the_variants_measured_exit_mix(capsys, arch, variant, tmp_path):
+    """Without --exit-probs a variant with exits leaves where the shipped agent left on val
+    (its export carries the mix), and the output names the source; the others run full depth."""
+    by_arch = _emulate(capsys, "--arch", arch, "--variant", variant)
+    by_export = _emulate(capsys, "--onnx", _as_exported(capsys, arch, variant, tmp_path / "x"))
+    source = by_arch["depth_source"]
+    assert source == by_export["depth_source"]
+    assert by_arch["mean_exit_layer"] == by_export["mean_exit_layer"]
+    if VARIANTS[variant].exit_layers:
+        assert source.startswith("measured (shipped LAM: ") and "val episodes" in source
+    else:
+        assert source == "full depth (no exit mix given)"
+
+
+def test_shipped_lam_measured_every_exit_variant():
+    from edgenav.model.exit_mix import measured_exit_mix
+
+    for name, v in VARIANTS.items():
+        mix = measured_exit_mix(name, EXIT_LAYERS)
+        assert (mix is not None) == bool(v.exit_layers), name
+        if mix is not None:
+            assert len(mix.probs) == len(EXIT_LAYERS) and 0 < sum(mix.probs) <= 1
+
+
 def test_uniform_precision_is_shown_per_part(capsys, arch):
     """A bare --precision quantizes the vision towers too; the output now says so."""
     assert main(["emulate", "--arch", arch, "--precision", "nf4", *RUN]) == 0

@@ -69,10 +69,14 @@ def load_model(args: argparse.Namespace):
             return SegmentedModel.load(path)
         return SegmentedModel.from_onnx(path)
     from edgenav.model.arch_export import export_arch
+    from edgenav.model.exit_mix import measured_exit_mix
 
     model = SegmentedModel.load(export_arch(args.arch, _exit_layers(args)))
     variant = _variant(args)
-    return model if variant is None else model.with_precisions(variant.precision_map)
+    if variant is None:
+        return model
+    mix = measured_exit_mix(variant.name, model.manifest.exit_layers)
+    return model.with_precisions(variant.precision_map).with_exit_mix(mix)
 
 
 def parts(model, cfg) -> dict[str, str]:

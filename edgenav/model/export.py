@@ -32,6 +32,7 @@ from torch import nn
 
 from edgenav.errors import EdgeNavError
 from edgenav.export import ExportContext, Segment, export_segments
+from edgenav.model.exit_mix import measured_exit_mix
 from edgenav.model.lam import PROMPT_TOKENS, NavLAM, build_lam
 from edgenav.model.variants import (
     DECODER_LINEARS,
@@ -210,7 +211,8 @@ def _with_lam_details(manifest: Manifest, lam: NavLAM, spec, merge: bool) -> Man
         "total_params": sum(s.params * s.copies for s in segments),
     }
     extra = {**manifest.extra, "order": _run_order(segments), "lam": lam_info}
-    return replace(manifest, segments=segments, extra=extra)
+    mix = measured_exit_mix(spec.name, manifest.exit_layers)
+    return replace(manifest, segments=segments, extra=extra, exit_mix=mix)
 
 
 def _lora_rank(lam: NavLAM) -> int:

@@ -34,10 +34,9 @@ from edgenav.model.checkpoint import load_state, read_state
 from edgenav.model.lam import NavInput, NavLAM, build_lam
 from edgenav.model.policies import EntropyExit, ExitPolicy, StaticExit, make_policy
 from edgenav.model.variants import LORA, WEIGHTS, Batches, build_variant, get_variant, is_lora_key
-from edgenav.paths import cache_root
+from edgenav.paths import SHIPPED_LAM, cache_root
 from edgenav.quant.checkpoint import load_quantized, save_quantized
 
-SHIPPED = Path(__file__).resolve().parents[1] / "data" / "lam"
 FILES = ("lam.json", "stage1.safetensors", "stage2.safetensors", "calib.npz")
 _ROOT = Path(__file__).resolve().parents[1]
 QUANT_CODE = tuple(_ROOT / p for p in ("quant/gptq.py", "quant/int8.py", "model/variants.py"))
@@ -49,7 +48,7 @@ class TrainedLAM:
 
     @classmethod
     def open(cls, root: str | Path | None = None) -> TrainedLAM:
-        root = SHIPPED if root is None else Path(root)
+        root = SHIPPED_LAM if root is None else Path(root)
         missing = [f for f in FILES if not (root / f).is_file()]
         if missing:
             raise EdgeNavError(f"{root}: not a trained LAM folder (missing {', '.join(missing)})")

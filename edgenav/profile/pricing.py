@@ -16,8 +16,6 @@ the variant's math (FP16 tensor cores, INT8 for w8a8), and all weight bytes / DR
 from __future__ import annotations
 
 import hashlib
-import os
-import shutil
 import tempfile
 from pathlib import Path
 
@@ -27,6 +25,7 @@ import pandas as pd
 from edgenav.model.variant_table import get_variant
 from edgenav.paths import cache_root
 from edgenav.profile.spec import NANO, EmuSpec, EmuUnit, EvalSpec, digest
+from orin_emu.atomic import atomic_dir
 
 ROOT = Path(__file__).resolve().parents[1]
 EXPORT_CODE = (
@@ -80,21 +79,12 @@ def prepare_export(emu: EmuSpec, spec: EvalSpec) -> Path:
     from edgenav.model.export import export_variant
     from edgenav.profile.navigate import model_of, one_thread
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
-        with one_thread():
-            if emu.arch == NANO:
-                lam = model_of(spec.checkpoint, spec.variant)
-                export_variant(spec.variant, NANO, tmp, lam=lam)
-            else:
-                export_variant(spec.variant, emu.arch, tmp, lora_r=trained.lora_r)
-        os.rename(tmp, out)  # atomic; a concurrent identical export may have won the race
-    except OSError:
-        if not (out / "manifest.json").is_file():
-            raise
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+    with atomic_dir(out, "manifest.json") as tmp, one_thread():
+        if emu.arch == NANO:
+            lam = model_of(spec.checkpoint, spec.variant)
+            export_variant(spec.variant, NANO, tmp, lam=lam)
+        else:
+            export_variant(spec.variant, emu.arch, tmp, lora_r=trained.lora_r)
     return out
 
 

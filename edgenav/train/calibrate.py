@@ -17,6 +17,10 @@ DeeR-VLA's static thresholds are then set for the *same mean compute* as the cho
 (layers per step on the same val episodes), greedily on the INT8 model's own head logits along
 its val trajectories (``policies.calibrate_static``), so the two exit rules are compared at
 equal cost.
+
+Each exit variant's exit mix (how often a step leaves at each exit layer) is then measured with
+its calibrated policy on the same val episodes (``measure_exit_mix``); exports carry it, so an
+early-exit variant priced without an agent's depth trace leaves where the trained agent does.
 """
 
 from __future__ import annotations
@@ -34,6 +38,7 @@ from edgenav.model.evaluate import evaluate
 from edgenav.model.exits import MAX_ENTROPY
 from edgenav.model.lam import NavLAM
 from edgenav.model.policies import EntropyExit, StaticExit, calibrate_static, make_policy
+from edgenav.model.variant_table import VARIANTS
 
 TAU_GRID = (0.1, 0.25, 0.4, 0.6, 0.8, 1.0)  # nats, within (0, ln 4]
 F_BETA = 2.0
@@ -122,3 +127,25 @@ def static_for_budget(
     if not math.isfinite(budget_layers):
         raise EdgeNavError(f"static budget {budget_layers} layers is not finite")
     return calibrate_static(logits, lam.exit_layers, lam.num_layers, budget_layers, nearest=True)
+
+
+def measure_exit_mix(
+    trained, dataset: EpisodeDataset, episodes: Sequence[Episode], num_envs: int = 32
+) -> dict[str, dict]:
+    """Per variant with an exit policy: the fraction of val steps that leave at each exit layer
+    (the rest run full depth) under its calibrated policy, as a manifest ``exit_mix``."""
+    out = {}
+    for name, spec in VARIANTS.items():
+        if not spec.exit_layers:
+            continue
+        res = evaluate("lam", episodes, dataset, lam=trained.model(name),
+                       policy=trained.policy(name), num_envs=num_envs,
+                       desc=f"{name} exit mix")  # fmt: skip
+        layers = np.concatenate([np.asarray(r.steps["exit_layer"]) for r in res.records])
+        probs = [round(float(np.mean(layers == e)), 5) for e in trained.meta["exit_layers"]]
+        out[name] = {
+            "probs": probs,
+            "source": f"{name} of the trained LAM on {len(episodes)} val episodes, "
+            f"{len(layers)} steps",
+        }
+    return out

@@ -35,7 +35,13 @@ from edgenav.model.lam import NavLAM, build_lam
 from edgenav.model.policies import make_policy
 from edgenav.model.trained import TrainedLAM
 from edgenav.model.variants import build_variant, is_lora_key
-from edgenav.train.calibrate import TauPoint, choose_tau, static_for_budget, sweep_tau
+from edgenav.train.calibrate import (
+    TauPoint,
+    choose_tau,
+    measure_exit_mix,
+    static_for_budget,
+    sweep_tau,
+)
 from edgenav.train.data import ImitationBuffer, collect
 from edgenav.train.imitation import CurveLog, OptimConfig, make_optimizer, train_steps
 from orin_emu.atomic import atomic_path, atomic_write
@@ -149,6 +155,7 @@ class Pipeline:
         qlora = self.stage2(stage1, buffer)
         self._write_stage2(qlora)
         self.calibrate()
+        self.measure_exits()
         return self.finish()
 
     def stage1(self, train) -> tuple[NavLAM, ImitationBuffer]:
@@ -288,6 +295,21 @@ class Pipeline:
         meta["static_budget_layers"] = chosen.mean_layers
         atomic_write(self.work / "lam.json", json.dumps(meta, indent=2))
         self._timed("calibrate", t0)
+
+    def measure_exits(self) -> None:
+        """Each exit variant's measured exit mix into lam.json (skipped once there)."""
+        meta_file = self.work / "lam.json"
+        meta = json.loads(meta_file.read_text())
+        if "exit_mix" in meta:
+            return
+        t0 = time.perf_counter()
+        val = self._benchmark("val")
+        episodes = choose_episodes(val, min(self.plan.val_episodes, len(val.episodes)),
+                                   self.plan.seed)  # fmt: skip
+        meta["exit_mix"] = measure_exit_mix(TrainedLAM.open(self.work), val, episodes,
+                                            self.plan.num_envs)  # fmt: skip
+        atomic_write(meta_file, json.dumps(meta, indent=2))
+        self._timed("exit_mix", t0)
 
     def finish(self) -> Path:
         """Validation numbers per variant into lam.json; the four files into ``out``."""

@@ -88,3 +88,42 @@ def test_decode_plan_grows_the_cache(model):
     assert [c.decode_tokens for c in plan.chunks] == [0, 1, 1, 1, 1]
     assert [c.passes[1].past for c in plan.chunks[1:]] == [10, 11, 12, 13]
     assert plan.chunks[0].prefill_tokens == 10
+
+
+def _with_mix(model, probs, source="val, 40 episodes"):
+    import dataclasses
+
+    from orin_emu.manifest import ExitMix
+
+    model.manifest = dataclasses.replace(model.manifest, exit_mix=ExitMix(probs, source))
+    return model
+
+
+def test_measured_exit_mix_is_the_default_depth_and_is_named(model):
+    """An export carrying its agent's exit mix is priced where the agent leaves (it ran at full
+    depth unless the caller guessed --exit-probs), and the plan says where the depths came from."""
+    plan = build_plan("nav-step", _with_mix(model, (0.6, 0.0, 0.1)), WorkloadOptions(steps=2000))
+    layers = np.asarray(plan.route_layers)[plan.step_routes]
+    assert plan.exit_layers == (2, 4, 6)
+    assert abs((layers == 2).mean() - 0.6) < 0.04 and (layers == 4).sum() == 0
+    assert abs((layers == 8).mean() - 0.3) < 0.04
+    assert plan.meta["depth_source"] == "measured (val, 40 episodes)"
+
+
+def test_given_exit_probs_override_the_measured_mix(model):
+    opts = WorkloadOptions(steps=50, exit_layers=(2, 4, 6), exit_probs=(0.0, 0.0, 0.0))
+    plan = build_plan("nav-step", _with_mix(model, (0.9, 0.0, 0.0)), opts)
+    assert set(np.asarray(plan.route_layers)[plan.step_routes]) == {8}
+    assert plan.meta["depth_source"] == "--exit-probs"
+    bare = build_plan("nav-step", model.__class__(), WorkloadOptions(steps=5))
+    assert bare.meta["depth_source"] == "full depth (no exit mix given)"
+
+
+@pytest.mark.parametrize(
+    "mix", [{"probs": [0.5, 0.6, 0.0]}, {"probs": [0.5]}, {"probs": "0.5"}, [0.1, 0.1, 0.1]]
+)
+def test_bad_exit_mix_in_a_manifest_is_one_line(mix):
+    from orin_emu.manifest import ExitMix
+
+    with pytest.raises(EmuError, match=r"exit_mix: needs probs, one in \[0, 1\] per exit layer"):
+        ExitMix.parse(mix, (2, 4, 6), "manifest.json: exit_mix")
