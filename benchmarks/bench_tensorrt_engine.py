@@ -7,7 +7,7 @@ format, per-channel weights, 4 random calibration images). Prices one forward (`
 batch 1, 224x224) on jetson-agx-orin-64gb MAXN with the ``tensorrt`` runtime:
 
 - FP16: the FP32 graph at ``--precision fp16``;
-- INT8 implicit: the FP32 graph at ``--precision int8`` (TensorRT calibrating it itself);
+- INT8 implicit: the FP32 graph at ``--precision w8a8`` (TensorRT calibrating it itself);
 - INT8 explicit: the QDQ graph as stored.
 
 Nothing here is fitted: the published figure is printed beside the emulated one only.
@@ -133,7 +133,7 @@ def main() -> None:
         fp32, qdq = export(Path(tmp))
         rows = [
             ("FP16", fp32, "fp16"),
-            ("INT8 implicit (--precision int8)", fp32, "w8a8"),
+            ("INT8 implicit (--precision w8a8)", fp32, "w8a8"),
             ("INT8 explicit (QDQ graph)", qdq, None),
         ]
         print(f"ResNet-50, batch 1, 224x224, {PROFILE} {MODE}, runtime tensorrt")

@@ -46,6 +46,7 @@ def runtime_rows() -> list[tuple[str, ...]]:
     rows = []
     for r in RUNTIMES:
         enqueue = "whole segment" if r.whole_segment else "op by op"
+        enqueue = "CUDA graph per segment" if r.graph_replay else enqueue
         nf4 = "own 4-bit GEMMs" if r.own_nf4_kernels else f"`--nf4-kernel` {'/'.join(NF4_KERNELS)}"
         kept = ", ".join(sorted(r.fp16_roles)) or "none"
         rows.append((f"`{r.name}`", "yes" if r.fuses else "no", enqueue, nf4, kept))

@@ -4,12 +4,21 @@
 (a graph that already holds quantized operators is priced as it is). ``lower`` groups nodes into
 the kernels a runtime launches:
 
-* ``tensorrt``: pointwise epilogues (bias, activation, residual add, quantize, layout copies)
-  fuse into their producer, pointwise+reduction chains (decomposed RMSNorm/softmax) into one
-  kernel, QK^T-softmax-PV into one fused attention kernel, DequantizeLinear folds into the INT8
-  GEMM that reads it, a KV Concat onto a graph input appends in place; views are free.
-* ``mlc``: TVM's operator fusion follows the same rules, with 4-bit dequantize always inside
-  the GEMM (MLC generates its own kernels; bitsandbytes is not involved).
+* every fusing runtime (``Runtime.fuses``): pointwise epilogues (bias, activation, residual
+  add, quantize, layout copies) fuse into their producer, pointwise+reduction chains
+  (decomposed RMSNorm/softmax) into one kernel, QK^T-softmax-PV into one fused attention
+  kernel, DequantizeLinear folds into the INT8 GEMM/conv that reads it, an inference
+  BatchNormalization right after a conv/GEMM folds into its weights at build time (no cost), a
+  KV Concat onto a graph input appends in place; views are free. ``mlc`` (TVM's operator
+  fusion) stops here, with 4-bit dequantize always inside the GEMM.
+* ``Runtime.engine_fusions`` (TensorRT's builder) adds the fusions whose producer output is
+  also read elsewhere: a pointwise epilogue with fan-out (SiLU ``x * sigmoid(x)``, erf-GELU)
+  fuses into the GEMM/conv with the whole pointwise subgraph; a QuantizeLinear (explicit, or
+  the one implicit ``--precision int8`` puts before each GEMM/conv) becomes an extra INT8
+  output of its producer's epilogue even when the FP16 value is read on (a residual); and a
+  DequantizeLinear folds into every reader that is a GEMM/conv, pointwise, a reduction or a view
+  (the reader reads INT8; any other activation DequantizeLinear is a pointwise epilogue), so a
+  QDQ graph lowers to INT8 kernels with no standalone Q/DQ kernel.
 * ``torch-eager``: no fusion, every non-view node is one kernel.
 
 NF4 (bitsandbytes, ``nf4_kernel="bnb"``): one token (M == 1) runs the fused 4-bit GEMV on the
@@ -33,6 +42,7 @@ from orin_emu.runtime import Runtime
 ANCHORS = {"gemm", "conv", "attention"}
 REDUCTIONS = {"reduce", "norm", "softmax"}
 POINTWISE = {"elementwise", "quant", "copy"}
+WEIGHT_FOLDED = {"BatchNormalization"}  # per-channel affine folded into a producer's weights
 # fused attention reads Q/K/V in any layout and slice of a packed QKV, and GQA heads natively
 LAYOUT_OPS = {"Transpose", "Expand", "Gather", "Slice"}
 LAUNCH_CLASS = {"gemm": "gemm", "conv": "gemm", "attention": "attention"}  # else "default"
@@ -145,38 +155,53 @@ class _Unit:
 def lower(nodes: Sequence[OpNode], runtime: Runtime, nf4_kernel: str = "bnb") -> list[Kernel]:
     """Kernels ``runtime`` launches for the trace, in execution order (views are dropped)."""
     fused, split_nf4 = runtime.fuses, runtime.splits_nf4(nf4_kernel)
-    units = _units(nodes, fused, split_nf4)
+    engine = fused and runtime.engine_fusions
+    units = _units(nodes, fused, split_nf4, engine)
     producers = {t.name: u.index for u in units for t in u.node.outputs}
     for u in units:
         for t in u.node.inputs:
             if t.name in producers:
                 units[producers[t.name]].consumers.add(u.index)
-    groups = _fuse(units, producers) if fused else [[u.index] for u in units]
+    groups = _fuse(units, producers, engine) if fused else [[u.index] for u in units]
     return [_kernel([units[i] for i in g], producers, fused) for g in groups]
 
 
-def _units(nodes: Sequence[OpNode], fused: bool, split_nf4: bool) -> list[_Unit]:
+def _units(nodes: Sequence[OpNode], fused: bool, split_nf4: bool, engine: bool) -> list[_Unit]:
     alias: dict[str, str] = {}
     dq_inputs: dict[str, tuple[TensorUse, ...]] = {}
     out: list[OpNode] = []
-    reader_kinds: dict[str, set[str]] = {}
+    reader_kinds: dict[str, list[str]] = {}
+    producer_kind = {t.name: n.kind for n in nodes for t in n.outputs}
     for node in nodes:
         for t in node.inputs:
-            reader_kinds.setdefault(t.name, set()).add(node.kind)
+            reader_kinds.setdefault(t.name, []).append(node.kind)
+    dq_readers = {"gemm", "conv"} | (POINTWISE | REDUCTIONS | {"view"} if engine else set())
     for node in nodes:
         node = _rename(node, alias)
-        if node.kind == "view" or _noop_cast(node):
+        if node.kind == "view" or _noop_cast(node) or (fused and _folds(node, producer_kind,
+                                                                        reader_kinds)):  # fmt: skip
             if node.inputs and node.outputs and not node.inputs[0].is_weight:
                 alias[node.outputs[0].name] = node.inputs[0].name
             continue
-        readers = reader_kinds.get(node.outputs[0].name, set()) if node.outputs else set()
-        if fused and node.op_type == "DequantizeLinear" and readers and readers <= {"gemm", "conv"}:
-            dq_inputs[node.outputs[0].name] = node.inputs  # folded into the INT8/W8 GEMM
+        readers = set(reader_kinds.get(node.outputs[0].name, ())) if node.outputs else set()
+        if fused and node.op_type == "DequantizeLinear" and readers and readers <= dq_readers:
+            dq_inputs[node.outputs[0].name] = node.inputs  # its readers read the INT8 tensor
             continue
+        if engine and node.kind == "dequant" and not node.inputs[0].is_weight:
+            node = dataclasses.replace(node, kind="elementwise")  # e.g. a graph output's DQ
         if fused and any(t.name in dq_inputs for t in node.inputs):
             node = _fold_dequant(node, dq_inputs)
         out.extend(_nf4_split(node) if split_nf4 and _is_nf4(node) else (node,))
     return [_Unit(n, i) for i, n in enumerate(out)]
+
+
+def _folds(node: OpNode, producer_kind: dict[str, str], readers: dict[str, list[str]]) -> bool:
+    """An inference BatchNormalization on the sole output use of a conv/GEMM: the builder scales
+    that op's weights and bias by it once, so it runs as nothing (the weights keep their size)."""
+    if node.op_type not in WEIGHT_FOLDED or not node.inputs:
+        return False
+    x = node.inputs[0].name
+    return producer_kind.get(x) in ("conv", "gemm") and len(readers.get(x, ())) == 1
 
 
 def _noop_cast(node: OpNode) -> bool:
@@ -203,7 +228,7 @@ def _fold_dequant(node: OpNode, dq_inputs: dict[str, tuple[TensorUse, ...]]) -> 
     ins: list[TensorUse] = []
     for t in node.inputs:
         ins.extend(dq_inputs.get(t.name, (t,)))
-    both = all(t.name in dq_inputs for t in node.inputs[:2])
+    both = node.kind in ("gemm", "conv") and all(t.name in dq_inputs for t in node.inputs[:2])
     return dataclasses.replace(
         node, inputs=tuple(ins), compute_dtype="int8" if both else node.compute_dtype
     )
@@ -251,14 +276,14 @@ def _nf4_tensors(node: OpNode) -> tuple[TensorUse, ...]:
 
 
 # ---- fusion
-def _fuse(units: list[_Unit], producers: dict[str, int]) -> list[list[int]]:
+def _fuse(units: list[_Unit], producers: dict[str, int], engine: bool) -> list[list[int]]:
     members: dict[int, list[int]] = {}
     for group in _attention_groups(units, producers):
         _assign(units, members, group)
     for u in units:
         if u.group >= 0:
             continue
-        merge = _mergeable(u, units, members, producers)
+        merge = _mergeable(u, units, members, producers, engine)
         _assign(units, members, [i for g in merge for i in members.pop(g)] + [u.index])
     return sorted((sorted(g) for g in members.values()), key=max)
 
@@ -279,28 +304,44 @@ def _role(units: list[_Unit], group: list[int]) -> str:
     return "pointwise" if kinds <= POINTWISE else "opaque"
 
 
-def _mergeable(u: _Unit, units, members, producers) -> list[int]:
-    """Producer groups ``u`` fuses into: each must feed nothing but its own members and ``u``."""
+def _mergeable(u: _Unit, units, members, producers, engine: bool) -> list[int]:
+    """Producer groups ``u`` fuses into: together they must feed nothing but their own members
+    and ``u`` (each on its own unless ``engine``: then a fan-out inside the merged set is fine,
+    and a quantize joins its producer as an extra output whatever else reads the producer)."""
     kind = u.node.kind
     if kind in ANCHORS or not (kind in POINTWISE or kind in REDUCTIONS):
         return []
-    candidates = []
-    for t in u.node.inputs:
-        p = producers.get(t.name)
-        if p is None or units[p].group in candidates or units[p].group < 0:
-            continue
-        g = units[p].group
-        inside = set(members[g]) | {u.index}
-        if all(c in inside for i in members[g] for c in units[i].consumers):
-            candidates.append(g)
+    groups = {units[producers[t.name]].group for t in u.node.inputs if t.name in producers}
+    groups = sorted(g for g in groups if g >= 0)
+    if engine and kind == "quant" and len(groups) == 1:
+        return groups
+
+    def closed(gs: list[int]) -> list[int]:
+        return _closed(gs, u, units, members) if engine else [
+            g for g in gs if _closed([g], u, units, members)
+        ]  # fmt: skip
+
+    candidates = closed(groups)
     roles = {g: _role(units, members[g]) for g in candidates}
     if kind in REDUCTIONS:  # prologue: pointwise or row-reduction chains, never after a GEMM
-        return [g for g in candidates if roles[g] in ("pointwise", "reduce")]
+        return closed([g for g in candidates if roles[g] in ("pointwise", "reduce")])
     anchors = [g for g in candidates if roles[g] in ("anchor", "opaque")]
     if anchors:  # epilogue of the latest producer; other inputs are read by it from DRAM
         keep = max(anchors, key=lambda g: max(members[g]))
-        return [keep] + [g for g in candidates if roles[g] == "pointwise"]
+        return closed([keep] + [g for g in candidates if roles[g] == "pointwise"])
     return candidates
+
+
+def _closed(groups: list[int], u: _Unit, units, members) -> list[int]:
+    """The largest subset of ``groups`` whose members' consumers all lie in the subset or are
+    ``u``: merging it with ``u`` leaves no edge out of and back into the fused kernel."""
+    keep = list(groups)
+    while True:
+        inside = {u.index}.union(*(members[g] for g in keep))
+        ok = [g for g in keep if all(c in inside for i in members[g] for c in units[i].consumers)]
+        if ok == keep:
+            return keep
+        keep = ok
 
 
 def _attention_groups(units: list[_Unit], producers: dict[str, int]) -> list[list[int]]:

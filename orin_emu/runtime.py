@@ -3,7 +3,10 @@
 The GPU side of a kernel (its time, its GPU-side launch latency) is the hardware model's job
 (``KernelTable``); this module prices the *host* side, which is where runtimes differ most:
 TensorRT and MLC enqueue a whole prebuilt segment at once, while eager PyTorch walks Python and
-the dispatcher for every op, so a slow or busy CPU can starve the GPU.
+the dispatcher for every op, so a slow or busy CPU can starve the GPU. A runtime with
+``graph_replay`` replays each segment as a captured CUDA graph: the CPU pays one
+``cudaGraphLaunch`` per segment whatever its kernel count, the GPU pays the launch latency once
+(the graph's first kernel) and only the device-side gap ``GRAPH_NODE_GAP_US`` between the others.
 
 All CPU costs are for one Cortex-A78AE core at ``REF_CPU_MHZ`` (the fastest clock any Orin
 profile runs its CPU at) and scale inversely with the power mode's CPU clock. No per-launch cost
@@ -18,6 +21,8 @@ import json
 from dataclasses import dataclass, replace
 from functools import cache
 from importlib import resources
+
+import numpy as np
 
 from orin_emu.errors import EmuError
 from orin_emu.profile import PowerMode
@@ -36,6 +41,13 @@ FP16_ROLES = frozenset({"lm_head"})
 # How bitsandbytes-style NF4 runs where a runtime leaves it to bitsandbytes: "bnb" = fused GEMV
 # for one token, dequantize + FP16 GEMM for more; "fused" = dequantize inside every GEMM.
 NF4_KERNELS = ("bnb", "fused")
+# assumption: 1.0 us of GPU idle between dependent kernels of a replayed CUDA graph. NVIDIA's
+# "Getting Started with CUDA Graphs" (A. Gray, NVIDIA developer blog, 2019) measures ~0.5 us per
+# kernel of overhead left for back-to-back short kernels in a graph on a V100 (3.4 us vs 2.9 us
+# of kernel time), against ~1 us un-captured; doubled for the Orin iGPU's lower clock and the
+# drain of a dependent kernel's last wave. The launch of the graph itself is priced as one
+# kernel launch (the hardware model's launch latency for its first kernel).
+GRAPH_NODE_GAP_US = 1.0
 
 
 @dataclass(frozen=True)
@@ -53,12 +65,33 @@ class Runtime:
     gpu_gap_us: float = 0.0  # GPU idle between dependent kernels beyond the HW launch latency
     token_us: float = 0.0  # host work per decoded token (sampling, stop check, detokenise)
     fp16_roles: frozenset[str] = FP16_ROLES  # roles kept FP16 under any --precision
+    graph_replay: bool = False  # each segment replays as one CUDA graph (see the docstring)
+    # the builder's pattern fusions beyond single-consumer chains (orin_emu.lowering docstring):
+    # fan-out epilogues (x * sigmoid(x)), the next layer's quantize as an extra INT8 output,
+    # DequantizeLinear folded into pointwise readers
+    engine_fusions: bool = False
     source: str = ""
 
+    def __post_init__(self) -> None:
+        if self.graph_replay and not self.whole_segment:
+            raise EmuError(f"runtime {self.name!r}: graph_replay needs whole_segment enqueue")
+
     def unit_cpu_us(self, n_kernels: int) -> float:
-        """CPU time to enqueue ``n_kernels`` kernels as one unit (one segment or one op)."""
+        """CPU time to enqueue ``n_kernels`` kernels as one unit (one segment or one op): one
+        graph launch for a replayed graph, else one launch (and dispatch) per kernel."""
         per_kernel = self.launch_us + self.dispatch_us
-        return self.segment_us + n_kernels * per_kernel
+        return self.segment_us + (per_kernel if self.graph_replay else n_kernels * per_kernel)
+
+    def launch_s(self, launch_s: np.ndarray, launched: np.ndarray) -> np.ndarray:
+        """GPU-side fixed cost of each kernel of one segment pass, from the hardware's launch
+        latency per kernel: unchanged on a stream; in a replayed graph the first launched kernel
+        pays it (the graph launch) and every later one the device-side gap only."""
+        if not self.graph_replay:
+            return launch_s
+        out = np.where(launched, GRAPH_NODE_GAP_US * 1e-6, 0.0)
+        first = np.flatnonzero(launched)[:1]
+        out[first] = launch_s[first]
+        return out
 
     def splits_nf4(self, nf4_kernel: str) -> bool:
         """Whether an NF4 GEMM of many tokens runs as dequantize + FP16 GEMM (bitsandbytes)."""
@@ -71,8 +104,11 @@ class Runtime:
 # - cudaLaunchKernel costs ~2-3 us of CPU on a desktop x86 core (NVIDIA CUDA best-practices
 #   guide quotes "a few microseconds"); an A78AE at 2.2 GHz has roughly half the single-thread
 #   performance of a current desktop core (assumption), so ~5 us per launch.
-# - TensorRT enqueueV3 walks the engine's layers and launches each kernel itself: launch_us plus
-#   a small per-engine call (assumption 20 us: context setup, binding checks).
+# - TensorRT: an engine is captured once into a CUDA graph and replayed (trtexec --useCudaGraph,
+#   the deployment the published Jetson benchmarks use): per segment one enqueue call
+#   (assumption 20 us: context setup, binding checks) and one cudaGraphLaunch, priced as one
+#   kernel launch (CUDA 12.6+ launches straight-line graphs in constant time, NVIDIA blog
+#   "Constant Time Launch for Straight-Line CUDA Graphs", 2024).
 # - PyTorch eager: per-op Python + dispatcher overhead is ~10 us on desktop x86 (the commonly
 #   measured figure for small ops in PyTorch's own overhead benchmarks); ~2x on an A78AE: 20 us.
 # - MLC (TVM relax VM): a packed-function call per kernel, lighter than PyTorch's dispatcher
@@ -92,7 +128,9 @@ RUNTIMES.register(
         whole_segment=True,
         sync_us=20.0,
         fuses=True,
-        source="assumed: CUDA launch ~2.5 us x86 -> 5 us A78AE; enqueueV3 call 20 us",
+        graph_replay=True,
+        engine_fusions=True,
+        source="assumed: CUDA (graph) launch ~2.5 us x86 -> 5 us A78AE; enqueue call 20 us",
     )
 )
 RUNTIMES.register(

@@ -109,7 +109,11 @@ class SegmentedModel:
         fmt = self._format(precision, seg, runtime)
         weights = fmt.name if fmt is not None else None
         dims = self._dims(seg, seq, past)
-        lowering = {"fuses": runtime.fuses, "split_nf4": runtime.splits_nf4(nf4_kernel)}
+        lowering = {
+            "fuses": runtime.fuses,
+            "engine_fusions": runtime.engine_fusions,
+            "split_nf4": runtime.splits_nf4(nf4_kernel),
+        }
         mem_key = (segment_name, *sorted(dims.items()), *lowering.values(), weights)
         if mem_key in self._kernels:
             return self._kernels[mem_key]
