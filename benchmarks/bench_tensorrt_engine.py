@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import sys
 import tempfile
+from dataclasses import replace
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -112,17 +113,20 @@ def register_missing_pools() -> None:
             ops.register(op)(pool)
 
 
-def emulate_ms(path: Path, precision: str | None) -> tuple[float, int]:
-    """(p50 latency in ms, kernels launched) of one batch-1 forward on the TensorRT runtime."""
+def emulate_ms(path: Path, precision: str | None, graph: bool = True) -> tuple[float, int]:
+    """(p50 latency in ms, kernels launched) of one batch-1 forward on the TensorRT runtime
+    (``graph=False``: the same engine enqueued kernel by kernel, without CUDA-graph replay)."""
     from orin_emu.profile import load_profile
+    from orin_emu.runtime import get_runtime
     from orin_emu.segments import SegmentedModel
     from orin_emu.sim import SimConfig, run_workload
     from orin_emu.workload import WorkloadOptions
 
     model = SegmentedModel.from_onnx(path)
-    cfg = SimConfig(profile=load_profile(PROFILE), power_mode=MODE, runtime="tensorrt",
+    runtime = replace(get_runtime("tensorrt"), graph_replay=graph)
+    cfg = SimConfig(profile=load_profile(PROFILE), power_mode=MODE, runtime=runtime,
                     precision=precision, jitter=0.0, thermal=False)  # fmt: skip
-    result = run_workload(model, "single-pass", WorkloadOptions(steps=1), cfg, breakdown=True)
+    result = run_workload(model, "single-pass", WorkloadOptions(steps=1), cfg)
     kernels = len(model.kernels("single", seq=1, runtime=cfg.runtime, precision=cfg.precision))
     return float(result.summary()["latency_ms"]["p50"]), kernels
 
@@ -137,10 +141,11 @@ def main() -> None:
             ("INT8 explicit (QDQ graph)", qdq, None),
         ]
         print(f"ResNet-50, batch 1, 224x224, {PROFILE} {MODE}, runtime tensorrt")
-        print(f"{'engine':36s} {'kernels':>8s} {'emulated ms':>12s}")
+        print(f"{'engine':36s} {'kernels':>8s} {'emulated ms':>12s} {'no CUDA graph':>14s}")
         for label, path, precision in rows:
             ms, n = emulate_ms(path, precision)
-            print(f"{label:36s} {n:8d} {ms:12.3f}")
+            stream, _ = emulate_ms(path, precision, graph=False)
+            print(f"{label:36s} {n:8d} {ms:12.3f} {stream:14.3f}")
         print(f"published, not fitted: INT8 {PUBLISHED_INT8_MS}")
 
 
