@@ -14,7 +14,7 @@ the kernels a runtime launches:
 * ``Runtime.engine_fusions`` (TensorRT's builder) adds the fusions whose producer output is
   also read elsewhere: a pointwise epilogue with fan-out (SiLU ``x * sigmoid(x)``, erf-GELU)
   fuses into the GEMM/conv with the whole pointwise subgraph; a QuantizeLinear (explicit, or
-  the one implicit ``--precision int8`` puts before each GEMM/conv) becomes an extra INT8
+  the one implicit INT8, ``--precision w8a8``, puts before each GEMM/conv) becomes an extra INT8
   output of its producer's epilogue even when the FP16 value is read on (a residual); and a
   DequantizeLinear folds into every reader that is a GEMM/conv, pointwise, a reduction or a view
   (the reader reads INT8; any other activation DequantizeLinear is a pointwise epilogue), so a

@@ -179,7 +179,7 @@ class ChunkPricer:
             table, launched = self._table(p)
             times = table.times_s(self.profile, self.mode, clock, share)
             launch, _, _ = table.components_s(self.profile, self.mode, clock, share)
-            times = times - launch + self.runtime.launch_s(launch, launched)  # graph replay
+            times = times + self.runtime.launch_delta_s(launch, launched)  # graph replay
             energy = table.energy_j(self.profile, self.mode, clock, times)
             times = np.where(launched, times + self.runtime.gpu_gap_us * 1e-6, 0.0)
             self._priced[key] = (times, np.where(launched, energy, 0.0))

@@ -82,16 +82,15 @@ class Runtime:
         per_kernel = self.launch_us + self.dispatch_us
         return self.segment_us + (per_kernel if self.graph_replay else n_kernels * per_kernel)
 
-    def launch_s(self, launch_s: np.ndarray, launched: np.ndarray) -> np.ndarray:
-        """GPU-side fixed cost of each kernel of one segment pass, from the hardware's launch
-        latency per kernel: unchanged on a stream; in a replayed graph the first launched kernel
-        pays it (the graph launch) and every later one the device-side gap only."""
-        if not self.graph_replay:
-            return launch_s
-        out = np.where(launched, GRAPH_NODE_GAP_US * 1e-6, 0.0)
-        first = np.flatnonzero(launched)[:1]
-        out[first] = launch_s[first]
-        return out
+    def launch_delta_s(self, launch_s: np.ndarray, launched: np.ndarray) -> np.ndarray:
+        """What this runtime's launch model adds to each kernel of one segment pass, given the
+        hardware's launch latency per kernel: nothing on a stream; in a replayed graph the first
+        launched kernel keeps it (the graph launch), every later one pays the gap instead."""
+        delta = np.zeros_like(launch_s)
+        if self.graph_replay:
+            later = np.flatnonzero(launched)[1:]
+            delta[later] = GRAPH_NODE_GAP_US * 1e-6 - launch_s[later]
+        return delta
 
     def splits_nf4(self, nf4_kernel: str) -> bool:
         """Whether an NF4 GEMM of many tokens runs as dequantize + FP16 GEMM (bitsandbytes)."""
