@@ -280,3 +280,40 @@ def test_int8_engine_is_faster_than_fp16_on_a_compute_bound_conv_net(agx, tmp_pa
         result = run_workload(sim_model, "single-pass", WorkloadOptions(steps=1), cfg)
         ms[precision] = result.summary()["latency_ms"]["p50"]
     assert ms["w8a8"] < 0.75 * ms["fp16"]
+
+
+def test_quantize_static_qdq_export_lowers_to_int8_convs(tmp_path):
+    """A torch ResNet block through onnxruntime's quantize_static (QDQ, per-channel): TensorRT
+    runs every conv in INT8 and no Q/DQ kernel but the FP32 input's conversion."""
+    import torch
+    from onnxruntime.quantization import CalibrationDataReader, QuantFormat, quantize_static
+    from torch import nn
+
+    class Block(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.body = nn.Sequential(nn.Conv2d(C, C, 3, padding=1), nn.BatchNorm2d(C),
+                                      nn.ReLU(), nn.Conv2d(C, C, 3, padding=1),
+                                      nn.BatchNorm2d(C))  # fmt: skip
+
+        def forward(self, x):
+            return torch.relu(self.body(x) + x)
+
+    class Images(CalibrationDataReader):
+        def __init__(self):
+            rng = np.random.default_rng(0)
+            self.data = iter([{"x": rng.standard_normal((1, C, HW, HW), np.float32)}] * 2)
+
+        def get_next(self):
+            return next(self.data, None)
+
+    fp32, qdq_path = tmp_path / "block.onnx", tmp_path / "block.qdq.onnx"
+    torch.onnx.export(Block().eval(), (torch.randn(1, C, HW, HW),), str(fp32),
+                      input_names=["x"], dynamo=False)  # fmt: skip
+    quantize_static(str(fp32), str(qdq_path), Images(), quant_format=QuantFormat.QDQ,
+                    per_channel=True)  # fmt: skip
+    trace = reprice_weights(trace_onnx(qdq_path), get_format("fp16"))
+    assert sum(n.op_type == "DequantizeLinear" for n in trace) >= 4
+    trt = lower(trace, TRT)
+    assert [(k.kind, k.compute_dtype) for k in trt[1:]] == [("conv", "int8")] * 2
+    assert trt[0].kind == "quant" and trt[0].inputs[0].name == "x"
