@@ -33,7 +33,7 @@ from orin_emu.hardware import LAUNCH_CLASSES
 from orin_emu.ir import Kernel, TensorUse
 from orin_emu.profile import COMPUTE_DTYPES
 
-_SOURCES = ("ops.py", "onnx_trace.py", "lowering.py", "formats.py", "runtime.py", "cache.py",
+_SOURCES = ("ops/*.py", "onnx_trace.py", "lowering.py", "formats.py", "runtime.py", "cache.py",
             "ir.py")  # fmt: skip
 
 
@@ -42,8 +42,9 @@ def code_version() -> str:
     """Hash of the modules whose logic shapes a cached kernel list."""
     here = Path(__file__).resolve().parent
     digest = hashlib.sha256()
-    for name in _SOURCES:
-        digest.update((here / name).read_bytes())
+    for pattern in _SOURCES:
+        for path in sorted(here.glob(pattern)):
+            digest.update(path.read_bytes())
     return digest.hexdigest()[:16]
 
 

@@ -33,6 +33,11 @@ from orin_emu.runtime import Runtime
 ANCHORS = {"gemm", "conv", "attention"}
 REDUCTIONS = {"reduce", "norm", "softmax"}
 POINTWISE = {"elementwise", "quant", "copy"}
+# kernels of their own (nothing fuses into a producer through them; pointwise consumers fuse
+# into them as an epilogue under tensorrt/mlc): pooling, depthwise stencils, resampling,
+# gathers, sort/select, FFTs, standalone dequantize, and ops priced by ops.fallback
+STANDALONE = {"pool", "stencil", "resample", "gather", "select", "fft", "dequant", "fallback"}
+KINDS = ANCHORS | REDUCTIONS | POINTWISE | STANDALONE | {"view"}  # every kind lowering knows
 # fused attention reads Q/K/V in any layout and slice of a packed QKV, and GQA heads natively
 LAYOUT_OPS = {"Transpose", "Expand", "Gather", "Slice"}
 LAUNCH_CLASS = {"gemm": "gemm", "conv": "gemm", "attention": "attention"}  # else "default"

@@ -193,12 +193,27 @@ def constant_tensors(proto: onnx.ModelProto, weights: set[str]) -> tuple[set[str
     return const, folded
 
 
-def _check_priceable(proto: onnx.ModelProto, weights: set[str]) -> None:
-    """Fail on an op without a cost function before shape inference trips over its outputs."""
+def unpriced_nodes(proto: onnx.ModelProto, weights: set[str]) -> list[tuple[str, str]]:
+    """(node name, op) of every executed node without a cost function, in graph order: the
+    nodes the memory-bound fallback prices (``ops.fallback``). Structure only, no shapes."""
     _, folded = constant_tensors(proto, weights)
-    for idx, node in enumerate(proto.graph.node):
-        if _node_name(node, idx) not in folded:
-            ops.lookup(node.op_type, node.domain, _node_name(node, idx))
+    return [
+        (_node_name(node, idx), ops.op_label(node.op_type, node.domain))
+        for idx, node in enumerate(proto.graph.node)
+        if _node_name(node, idx) not in folded and not ops.is_priced(node.op_type, node.domain)
+    ]
+
+
+def fallback_ops(model: str | Path | onnx.ModelProto) -> list[tuple[str, str]]:
+    """``unpriced_nodes`` of a graph file or proto (read without weights)."""
+    proto, _, weights = load_model(model)
+    return unpriced_nodes(proto, weights)
+
+
+def _check_priceable(proto: onnx.ModelProto, weights: set[str]) -> None:
+    """strict_ops: fail on an op without a cost function before shape inference runs."""
+    for name, op in unpriced_nodes(proto, weights)[:1]:
+        raise ops.unpriced_error(op, name)
 
 
 def _fold_constants(proto: onnx.ModelProto) -> onnx.ModelProto:
@@ -392,13 +407,25 @@ def _symbolic_infer(proto: onnx.ModelProto, label: str) -> onnx.ModelProto:
 
 # ---------------------------------------------------------------- tracing
 def trace_onnx(
-    model: str | Path | onnx.ModelProto, dims: dict[str, int] | None = None, *, segment: str = ""
+    model: str | Path | onnx.ModelProto,
+    dims: dict[str, int] | None = None,
+    *,
+    segment: str = "",
+    strict_ops: bool = False,
 ) -> list[OpNode]:
-    """Per-node cost trace of a graph with its symbolic dims bound to ``dims``."""
+    """Per-node cost trace of a graph with its symbolic dims bound to ``dims``; ops without a
+    cost function are priced by ``ops.fallback`` (``strict_ops``: a one-line EmuError)."""
     proto, label, weights = load_model(model)
-    _check_priceable(proto, weights)
+    if strict_ops:
+        _check_priceable(proto, weights)
     bind_dims(proto, dict(dims or {}), label)
-    inferred, shapes = infer_shapes(_fold_constants(proto), label)
+    try:
+        inferred, shapes = infer_shapes(_fold_constants(proto), label)
+    except EmuError:  # an op no one knows stops inference: say so rather than what failed
+        custom = [(n, op) for n, op in unpriced_nodes(proto, weights) if "::" in op]
+        if custom:
+            raise _unshaped(label, *custom[0]) from None
+        raise
     inits = {i.name for i in inferred.graph.initializer}
     const, folded = constant_tensors(inferred, weights | inits)
     meta = {p.key: p.value for p in proto.metadata_props}
@@ -450,6 +477,10 @@ def _trace_node(node, idx, shapes, const, folded, needed, segment, label) -> OpN
         ins = tuple(_tensor(i, shapes, const, name, label) for i in node.input if i in shapes)
         outs = tuple(_tensor(o, shapes, const, name, label) for o in node.output if o in shapes)
         return OpNode(name, node.op_type, node.domain, "view", 0.0, ins, outs, "fp16", seg, layer)
+    if not ops.is_priced(node.op_type, node.domain) and not all(
+        o in shapes for o in node.output if o in needed
+    ):
+        raise _unshaped(label, name, ops.op_label(node.op_type, node.domain))
     ins_opt = tuple(_tensor(i, shapes, const, name, label) if i else None for i in node.input)
     outs = tuple(
         _tensor(o, shapes, const, name, label)
@@ -464,7 +495,7 @@ def _trace_node(node, idx, shapes, const, folded, needed, segment, label) -> OpN
         ins_opt,
         outs,
     )
-    cost = ops.lookup(node.op_type, node.domain, name)(view)
+    cost = ops.lookup(node.op_type, node.domain)(view)
     ins = tuple(
         dataclasses.replace(t, nbytes=cost.reads[k]) if k in cost.reads else t
         for k, t in enumerate(ins_opt)
@@ -483,6 +514,13 @@ def _trace_node(node, idx, shapes, const, folded, needed, segment, label) -> OpN
         seg,
         layer,
         cost.gemm_mnk,
+    )
+
+
+def _unshaped(label: str, node: str, op: str) -> EmuError:
+    return EmuError(
+        f"{label}: op {op} at node '{node}' has no cost function and no shape inference "
+        "knows its outputs; register one with orin_emu.ops.register(..., output_shape=...)"
     )
 
 

@@ -42,6 +42,17 @@ def _power_text(pw: dict, mode: str | None) -> str:
     return f"{text}  ({verdict} the {mode} budget of {pw['budget']:.0f} W)"
 
 
+def fallback_line(counts: dict[str, int]) -> str:
+    """The report line: 3 ops of 2 kinds priced by fallback: Foo (2), Bar (1) (most first)."""
+    total, kinds = sum(counts.values()), len(counts)
+    by_count = sorted(counts.items(), key=lambda kv: (-kv[1], kv[0]))
+    listed = ", ".join(f"{op} ({n})" for op, n in by_count)
+    return (
+        f"{total} op{'s' * (total != 1)} of {kinds} kind{'s' * (kinds != 1)} priced by fallback:"
+        f" {listed} (memory bound: no cost function; --strict-ops refuses them)"
+    )
+
+
 @dataclass
 class RunResult:
     """Everything one emulated run produced: streamed per-step metrics, steps per route."""
@@ -65,6 +76,7 @@ class RunResult:
     duration_s: float = 0.0  # emulated time of the whole run
     thermal_tau_s: float | None = None  # the thermal model's slow time constant (None: off)
     breakdown: StepBreakdown | None = None  # one full-depth step kernel by kernel, on request
+    fallback_ops: dict[str, int] = field(default_factory=dict)  # op -> nodes priced by fallback
 
     @property
     def latency_s(self) -> np.ndarray:
@@ -100,9 +112,9 @@ class RunResult:
         }
 
     def warnings(self) -> list[str]:
-        """What makes the figures less than they seem: power over budget, an unsettled
-        thermal state."""
-        out = []
+        """What makes the figures less than they seem: ops priced by the fallback, power over
+        budget, an unsettled thermal state."""
+        out = [fallback_line(self.fallback_ops)] if self.fallback_ops else []
         pw = self.power()
         mode = self.inputs.get("power_mode", "this")
         if not pw["within_budget"]:
@@ -152,6 +164,7 @@ class RunResult:
             "timeline": _timeline_json(self.timeline.rows()),
             "emulated_s": self.duration_s,
             "thermal_settle_s": self.settle_s,
+            "fallback_ops": dict(self.fallback_ops),
             "warnings": self.warnings(),
         }
         if samples:

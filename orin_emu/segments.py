@@ -23,7 +23,7 @@ from orin_emu.formats import WeightFormat, get_format
 from orin_emu.ir import Kernel, OpNode
 from orin_emu.lowering import lower, reprice_weights
 from orin_emu.manifest import Manifest, SegmentSpec
-from orin_emu.onnx_trace import stored_weight_bytes, trace_onnx
+from orin_emu.onnx_trace import fallback_ops, stored_weight_bytes, trace_onnx
 from orin_emu.runtime import FP16_ROLES, Runtime
 
 if TYPE_CHECKING:
@@ -146,6 +146,15 @@ class SegmentedModel:
                 self.cache.put(key, value)
             out[seg.name] = value
         return out
+
+    def fallback_ops(self) -> list[tuple[str, str, str]]:
+        """(graph file, node, op) of every node the memory-bound fallback prices (``ops.base``),
+        each graph file once (a scan of the graph's structure, not of its weights)."""
+        return [
+            (name, node, op)
+            for name in dict.fromkeys(self._files)
+            for node, op in fallback_ops(self.root / name)
+        ]
 
     # ---- helpers
     def _format(

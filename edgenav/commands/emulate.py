@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from collections import Counter
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -166,8 +167,9 @@ def run(args: argparse.Namespace) -> RunResult:
     )
     check_options(opts)  # before the (slow, cached) export
     model = load_model(args)
+    fallback = _fallback_ops(model, args.strict_ops)
     echo = inputs_echo(args, model, mode.name, cfg)
-    return run_workload(
+    result = run_workload(
         model,
         args.workload,
         opts,
@@ -178,6 +180,19 @@ def run(args: argparse.Namespace) -> RunResult:
         samples=args.samples,
         breakdown=args.breakdown,
     )
+    result.fallback_ops = fallback
+    return result
+
+
+def _fallback_ops(model, strict: bool) -> dict[str, int]:
+    """Op -> nodes the memory-bound fallback prices; ``strict``: the first one is an error."""
+    from orin_emu.ops import unpriced_error
+
+    found = model.fallback_ops()
+    if strict and found:
+        graph, node, op = found[0]
+        raise EdgeNavError(f"{graph}: {unpriced_error(op, node)}")
+    return dict(Counter(op for _, _, op in found))
 
 
 def _si(value: float, unit: str) -> str:
@@ -338,6 +353,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         choices=FORMATS.names(),
         default=None,
         help="stored weight format; choices: %(choices)s (default: as the graph stores it)",
+    )
+    p.add_argument(
+        "--strict-ops",
+        action="store_true",
+        help="refuse a graph with an op that has no cost function (default: price it by the "
+        "memory-bound fallback and count it in the report)",
     )
     p.add_argument(
         "--profile", required=True, help="Jetson profile name (listed below) or a .toml path"

@@ -112,28 +112,30 @@ def test_a_registered_op_cost_prices_a_graph_without_other_edits(tmp_path):
     from onnx import TensorProto, helper, save
 
     graph = helper.make_graph(
-        [helper.make_node("MaxPool", ["x"], ["y"], kernel_shape=[2, 2], strides=[2, 2])],
-        "pool",
-        [helper.make_tensor_value_info("x", TensorProto.FLOAT16, [1, 8, 16, 16])],
-        [helper.make_tensor_value_info("y", TensorProto.FLOAT16, [1, 8, 8, 8])],
+        [helper.make_node("Det", ["x"], ["y"])],
+        "det",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT16, [8, 16, 16])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT16, [8])],
     )
-    path = tmp_path / "pool.onnx"
+    path = tmp_path / "det.onnx"
     save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 20)]), path)
-    with pytest.raises(EmuError, match="cannot price op MaxPool"):
-        trace_onnx(path)
+    (node,) = trace_onnx(path)  # no cost function: the memory-bound fallback
+    assert node.kind == ops.FALLBACK_KIND and node.flops == 8
+    with pytest.raises(EmuError, match="cannot price op Det at node 'Det_0'"):
+        trace_onnx(path, strict_ops=True)
 
-    @ops.register("MaxPool")
-    def _maxpool(node: ops.NodeView) -> ops.Cost:
-        window = 4  # one compare per input element of the 2x2 window
-        return ops.Cost("reduce", window * ops.numel(node.out()))
+    @ops.register("Det")
+    def _det(node: ops.NodeView) -> ops.Cost:
+        n = node.inp(0).shape[-1]  # LU decomposition: 2/3 n^3 FLOPs per matrix
+        return ops.Cost("reduce", 2 / 3 * n**3 * ops.numel(node.out()))
 
     try:
-        (node,) = trace_onnx(path)
+        (node,) = trace_onnx(path, strict_ops=True)
         (kernel,) = lower([node], get_runtime("torch-eager"))
-        assert kernel.kind == "reduce" and kernel.flops == 4 * 8 * 8 * 8
+        assert kernel.kind == "reduce" and kernel.flops == pytest.approx(2 / 3 * 16**3 * 8)
         assert kernel.bytes_read == 8 * 16 * 16 * 2
     finally:
-        del ops.REGISTRY[("", "MaxPool")]
+        del ops.REGISTRY[("", "Det")]
 
 
 def test_duplicate_names_are_refused():

@@ -1,15 +1,9 @@
-"""Operator registry: (domain, op_type) -> an ``OpCost`` entry giving kind, FLOPs and DRAM reads.
-
-An operator is added by one decorated cost function, here or in the caller's own module
-(``@ops.register("MaxPool")``), as ONNX's reference evaluator takes ``new_ops``: nothing else
-changes. An op that no shape inference knows brings its output shape too (``output_shape=``).
+"""Core operators: views, pointwise math, data movement, reductions, norms, matmuls, attention.
 
 nn-Meter's lesson is that each operator knows its own shape and its own cost; the trace builder
 (``onnx_trace``) hands a cost function a :class:`NodeView` whose tensors already carry exact
 shapes, dtypes and byte counts (packed 4-bit weights are uint8 tensors of their packed size, so
-their bytes are exact by construction). A cost function only says what kind of kernel family
-runs the node, how many FLOPs it does (a multiply-add counts 2) and, where an op reads only part
-of an input (Gather rows of an embedding table, a Slice), how many bytes it really reads.
+their bytes are exact by construction).
 
 FLOPs of pointwise ops count arithmetic per output element with a small per-op weight
 (transcendentals ~4, GELU ~8). These ops are memory bound on every Orin, so the weights hardly
@@ -19,100 +13,10 @@ move a latency; they exist so that FLOPs are never silently zero.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
 from typing import Any
 
-from orin_emu.errors import EmuError
 from orin_emu.ir import TensorUse
-
-MS = "com.microsoft"
-
-
-@dataclass(frozen=True)
-class NodeView:
-    """What a cost function sees of an ONNX node: attributes and fully shaped tensors."""
-
-    name: str
-    op_type: str
-    domain: str
-    attrs: dict[str, Any]
-    inputs: tuple[TensorUse | None, ...]  # None for an omitted optional input
-    outputs: tuple[TensorUse, ...]
-
-    def inp(self, i: int) -> TensorUse | None:
-        return self.inputs[i] if i < len(self.inputs) else None
-
-    def out(self, i: int = 0) -> TensorUse | None:
-        return self.outputs[i] if i < len(self.outputs) else None
-
-
-@dataclass(frozen=True)
-class Cost:
-    kind: str
-    flops: float = 0.0
-    compute_dtype: str | None = None  # None: derived from the float dtype of the tensors
-    gemm_mnk: tuple[int, int, int] | None = None
-    reads: dict[int, int] = field(default_factory=dict)  # input index -> bytes really read
-
-
-CostFn = Callable[[NodeView], Cost]
-ShapeFn = Callable[[tuple[int, ...], dict[str, Any]], tuple[int, ...]]
-
-
-@dataclass(frozen=True)
-class OpCost:
-    """How one operator is priced: its cost function, and its output shape from the first
-    input's shape and the attributes where neither onnx nor ORT's symbolic inference knows it."""
-
-    cost: CostFn
-    output_shape: ShapeFn | None = None
-
-
-REGISTRY: dict[tuple[str, str], OpCost] = {}
-
-
-def register(
-    *op_types: str, domains: Sequence[str] = ("",), output_shape: ShapeFn | None = None
-) -> Callable[[CostFn], CostFn]:
-    """Decorator: price ``op_types`` (in each of ``domains``) with the decorated function."""
-
-    def deco(fn: CostFn) -> CostFn:
-        for domain in domains:
-            for op in op_types:
-                REGISTRY[(normalize_domain(domain), op)] = OpCost(fn, output_shape)
-        return fn
-
-    return deco
-
-
-def normalize_domain(domain: str) -> str:
-    return "" if domain in ("", "ai.onnx") else domain
-
-
-def lookup(op_type: str, domain: str, node_name: str) -> CostFn:
-    entry = REGISTRY.get((normalize_domain(domain), op_type))
-    if entry is None:
-        where = f"{domain}::{op_type}" if domain else op_type
-        raise EmuError(f"cannot price op {where} at node '{node_name}': no cost function for it")
-    return entry.cost
-
-
-def output_shape_rule(op_type: str, domain: str) -> ShapeFn | None:
-    """The registered output-shape rule of an op (None: shape inference knows it)."""
-    entry = REGISTRY.get((normalize_domain(domain), op_type))
-    return entry.output_shape if entry is not None else None
-
-
-def numel(t: TensorUse | None) -> int:
-    return math.prod(t.shape) if t is not None else 0
-
-
-def _need(node: NodeView, t: TensorUse | None, what: str) -> TensorUse:
-    if t is None:
-        raise EmuError(f"node '{node.name}' ({node.op_type}) has no {what}")
-    return t
-
+from orin_emu.ops.base import MS, Cost, CostFn, NodeView, attr_str, need, numel, register
 
 # ---- views: shape-only ops cost nothing (they alias their input or are folded at build time)
 VIEW_OPS = (
@@ -140,9 +44,14 @@ POINTWISE_FLOPS: dict[str, float] = {
     **dict.fromkeys(
         "Add Sub Mul Div Pow Sqrt Reciprocal Neg Abs Relu Max Min Where Clip Equal Less Greater "
         "LessOrEqual GreaterOrEqual Not And Or Xor IsNaN IsInf Floor Ceil Round Sign Mod "
-        "BitShift PRelu LeakyRelu".split(),
+        "BitShift PRelu LeakyRelu ThresholdedRelu BitwiseAnd BitwiseOr BitwiseXor BitwiseNot "
+        "Sum Mean OneHot".split(),
         1.0,
     ),
+    **dict.fromkeys(
+        "Tan Asin Acos Atan Sinh Cosh Asinh Acosh Atanh Celu Softsign Swish".split(), 4.0
+    ),
+    "Shrink": 2.0,
     **dict.fromkeys("Cast CastLike".split(), 0.0),
     **dict.fromkeys("Exp Log Erf Tanh Sigmoid Sin Cos Softplus Elu Selu HardSwish".split(), 4.0),
     "HardSigmoid": 3.0,
@@ -175,7 +84,13 @@ def _range(node: NodeView) -> Cost:
 
 
 # ---- data movement: no math, bytes as read
-@register("Transpose", "Concat", "Split", "Expand", "Tile", "Pad", "Trilu", "Resize")
+COPY_OPS = (
+    "Transpose Concat Split Expand Tile Pad Trilu DepthToSpace SpaceToDepth ReverseSequence "
+    "Compress MaxUnpool Col2Im CenterCropPad SplitToSequence ConcatFromSequence"
+).split()
+
+
+@register(*COPY_OPS)
 def _copy(node: NodeView) -> Cost:
     return Cost("copy")
 
@@ -188,21 +103,23 @@ def _slice(node: NodeView) -> Cost:
 @register("Gather", "GatherElements", "GatherND")
 def _gather(node: NodeView) -> Cost:
     """Reads only the gathered rows of the table (an embedding lookup does not stream the table)."""
-    data = _need(node, node.inp(0), "data input")
+    data = need(node, node.inp(0), "data input")
     return Cost("gather", reads={0: min(data.nbytes, node.out().nbytes)})
 
 
 @register("ScatterND", "ScatterElements")
 def _scatter(node: NodeView) -> Cost:
     """An in-place update (KV-cache write): reads and writes the updates, not the whole buffer."""
-    updates = _need(node, node.inp(2), "updates input")
+    updates = need(node, node.inp(2), "updates input")
     return Cost("copy", reads={0: updates.nbytes})
 
 
 # ---- reductions and normalisations
 REDUCE_FLOPS = {
     **dict.fromkeys("ReduceMean ReduceSum ReduceMax ReduceMin ReduceProd ArgMax ArgMin".split(), 1),
-    **dict.fromkeys("ReduceSumSquare ReduceL2 ReduceL1 ReduceLogSumExp TopK".split(), 2.0),
+    **dict.fromkeys(
+        "ReduceSumSquare ReduceL2 ReduceL1 ReduceLogSum ReduceLogSumExp TopK Hardmax".split(), 2.0
+    ),
 }
 
 
@@ -219,12 +136,22 @@ NORM_FLOPS = {
     "SkipLayerNormalization": 9.0,
     "GroupNormalization": 8.0,
     "InstanceNormalization": 8.0,
+    "LpNormalization": 3.0,  # square, sum, divide
+    "MeanVarianceNormalization": 7.0,
+    "GroupNorm": 8.0,  # com.microsoft NHWC GroupNorm (diffusion UNets)
+    "SkipGroupNorm": 9.0,
 }
 
 
 @register(*NORM_FLOPS, domains=("", MS))
 def _norm(node: NodeView) -> Cost:
     return Cost("norm", NORM_FLOPS[node.op_type] * numel(node.inp(0)))
+
+
+@register("LRN")
+def _lrn(node: NodeView) -> Cost:
+    """A square-sum over ``size`` neighbouring channels, then a pow and a divide per element."""
+    return Cost("norm", (2.0 * int(node.attrs["size"]) + 6.0) * numel(node.inp(0)))
 
 
 @register("Softmax", "LogSoftmax")
@@ -234,33 +161,31 @@ def _softmax(node: NodeView) -> Cost:
 
 # ---- matrix products
 def _matmul_mnk(node: NodeView, k: int, n: int) -> tuple[int, int, int]:
-    out = _need(node, node.out(), "output")
+    out = need(node, node.out(), "output")
     return (numel(out) // max(n, 1), n, k)
 
 
-def _gemm_cost(node: NodeView, k: int, n: int, compute: str | None, extra: float = 0.0) -> Cost:
+def gemm_cost(node: NodeView, k: int, n: int, compute: str | None, extra: float = 0.0) -> Cost:
     m, n, k = _matmul_mnk(node, k, n)
     return Cost("gemm", 2.0 * m * n * k + extra, compute, (m, n, k))
 
 
 @register("MatMul")
 def _matmul(node: NodeView) -> Cost:
-    a, b = _need(node, node.inp(0), "A input"), _need(node, node.inp(1), "B input")
-    return _gemm_cost(node, a.shape[-1], b.shape[-1] if len(b.shape) > 1 else 1, None)
+    a, b = need(node, node.inp(0), "A input"), need(node, node.inp(1), "B input")
+    return gemm_cost(node, a.shape[-1], b.shape[-1] if len(b.shape) > 1 else 1, None)
 
 
 @register("MatMulInteger", "MatMulIntegerToFloat", "DynamicQuantizeMatMul", domains=("", MS))
 def _matmul_int8(node: NodeView) -> Cost:
-    a, b = _need(node, node.inp(0), "A input"), _need(node, node.inp(1), "B input")
-    return _gemm_cost(node, a.shape[-1], b.shape[-1] if len(b.shape) > 1 else 1, "int8")
+    a, b = need(node, node.inp(0), "A input"), need(node, node.inp(1), "B input")
+    return gemm_cost(node, a.shape[-1], b.shape[-1] if len(b.shape) > 1 else 1, "int8")
 
 
 @register("Einsum")
 def _einsum(node: NodeView) -> Cost:
     """2 FLOPs per point of the full index space (every letter's size multiplied)."""
-    equation = node.attrs["equation"]
-    equation = equation.decode() if isinstance(equation, bytes) else str(equation)
-    lhs = equation.replace(" ", "").split("->")[0]
+    lhs = attr_str(node, "equation", "").replace(" ", "").split("->")[0]
     sizes: dict[str, int] = {}
     for term, t in zip(lhs.split(","), node.inputs, strict=False):
         letters = term.replace("...", "")
@@ -271,11 +196,11 @@ def _einsum(node: NodeView) -> Cost:
 
 @register("Gemm")
 def _gemm(node: NodeView) -> Cost:
-    a = _need(node, node.inp(0), "A input")
+    a = need(node, node.inp(0), "A input")
     k = a.shape[0] if node.attrs.get("transA", 0) else a.shape[-1]
     n = node.out().shape[-1]
     bias = numel(node.out()) if node.inp(2) is not None else 0
-    return _gemm_cost(node, k, n, None, float(bias))
+    return gemm_cost(node, k, n, None, float(bias))
 
 
 def bnb4_output_shape(a_shape: tuple[int, ...], attrs: dict[str, Any]) -> tuple[int, ...]:
@@ -287,27 +212,11 @@ def bnb4_output_shape(a_shape: tuple[int, ...], attrs: dict[str, Any]) -> tuple[
 @register("MatMulNBits", domains=(MS,))
 def _matmul_4bit(node: NodeView) -> Cost:
     """Weight-only quantized GEMM: FP16 math on dequantized weights; packed bytes come from B."""
-    return _gemm_cost(node, int(node.attrs["K"]), int(node.attrs["N"]), "fp16")
-
-
-@register("Conv", "ConvTranspose")
-def _conv(node: NodeView) -> Cost:
-    x, w = _need(node, node.inp(0), "X input"), _need(node, node.inp(1), "W input")
-    out = node.out()
-    group = int(node.attrs.get("group", 1))
-    ksize = math.prod(w.shape[2:])
-    bias = numel(out) if node.inp(2) is not None else 0
-    if node.op_type == "ConvTranspose":  # each input pixel scatters into Cout/group * kernel
-        macs = numel(x) * w.shape[1] * ksize
-        mnk = (numel(x) // x.shape[1], w.shape[1] * group, w.shape[0] // group)
-    else:
-        macs = numel(out) * w.shape[1] * ksize
-        mnk = (numel(out) // out.shape[1], out.shape[1], w.shape[1] * ksize)
-    return Cost("conv", 2.0 * macs + bias, None, mnk)
+    return gemm_cost(node, int(node.attrs["K"]), int(node.attrs["N"]), "fp16")
 
 
 # ---- attention operators: QK^T and PV products plus the softmax between them
-def _attention_flops(q_elems: int, y_elems: int, head_dim: int, total_seq: int) -> float:
+def attention_flops(q_elems: int, y_elems: int, head_dim: int, total_seq: int) -> float:
     """2*T per Q element (QK^T) + 2*T per output element (PV) + 5 per score (softmax)."""
     return 2.0 * total_seq * (q_elems + y_elems) + 5.0 * total_seq * q_elems / head_dim
 
@@ -319,48 +228,52 @@ def _seq_of(t: TensorUse | None, axis: int) -> int:
 @register("Attention")
 def _onnx_attention(node: NodeView) -> Cost:
     """ONNX Attention (opset 23): Q/K/V 4-D [B, H, S, hd] or 3-D [B, S, H*hd], optional past."""
-    q, k = _need(node, node.inp(0), "Q input"), _need(node, node.inp(1), "K input")
+    q, k = need(node, node.inp(0), "Q input"), need(node, node.inp(1), "K input")
     if len(q.shape) == 4:
         head_dim, kv_seq = q.shape[-1], k.shape[2]
     else:
         head_dim, kv_seq = q.shape[-1] // int(node.attrs["q_num_heads"]), k.shape[1]
     total = kv_seq + _seq_of(node.inp(4), 2)
-    return Cost("attention", _attention_flops(numel(q), numel(node.out()), head_dim, total))
+    return Cost("attention", attention_flops(numel(q), numel(node.out()), head_dim, total))
 
 
 @register("MultiHeadAttention", domains=(MS,))
 def _ms_mha(node: NodeView) -> Cost:
-    q = _need(node, node.inp(0), "query input")
+    q = need(node, node.inp(0), "query input")
     heads = int(node.attrs["num_heads"])
     head_dim = q.shape[-1] // heads if len(q.shape) == 3 else q.shape[-1]
     key = node.inp(1)
     total = _seq_of(node.out(1), 2) or _seq_of(key, 1 if key and len(key.shape) == 3 else 2)
-    return Cost("attention", _attention_flops(numel(q), numel(node.out()), head_dim, total))
+    return Cost("attention", attention_flops(numel(q), numel(node.out()), head_dim, total))
 
 
 @register("GroupQueryAttention", domains=(MS,))
 def _ms_gqa(node: NodeView) -> Cost:
     """Total length = past + new tokens (with a shared max-length KV buffer as past this is the
     buffer length: an upper bound, as the kernel's cost then depends on seqlens_k data)."""
-    q, y = _need(node, node.inp(0), "query input"), node.out()
+    q, y = need(node, node.inp(0), "query input"), node.out()
     heads = int(node.attrs["num_heads"])
     head_dim = y.shape[-1] // heads
     total = _seq_of(node.inp(3), 2) + q.shape[1]
-    return Cost("attention", _attention_flops(numel(y), numel(y), head_dim, total))
+    return Cost("attention", attention_flops(numel(y), numel(y), head_dim, total))
 
 
 @register("Attention", domains=(MS,))
 def _ms_attention(node: NodeView) -> Cost:
+    return ms_attention_cost(node, past_at=4)
+
+
+def ms_attention_cost(node: NodeView, past_at: int, compute: str | None = None) -> Cost:
     """com.microsoft Attention: the fused QKV projection (weights [in, 3*hidden]) + attention."""
-    x, w = _need(node, node.inp(0), "input"), _need(node, node.inp(1), "weights input")
+    x, w = need(node, node.inp(0), "input"), need(node, node.inp(1), "weights input")
     y = node.out()
     heads = int(node.attrs["num_heads"])
     hidden = y.shape[-1]
-    total = x.shape[1] + _seq_of(node.inp(4), 3)  # past is [2, B, N, P, H]
+    total = x.shape[1] + _seq_of(node.inp(past_at), 3)  # past is [2, B, N, P, H]
     tokens = numel(x) // x.shape[-1]
     proj = 2.0 * tokens * w.shape[0] * w.shape[1]
-    flops = proj + _attention_flops(numel(y), numel(y), hidden // heads, total)
-    return Cost("attention", flops, None, (tokens, w.shape[1], w.shape[0]))
+    flops = proj + attention_flops(numel(y), numel(y), hidden // heads, total)
+    return Cost("attention", flops, compute, (tokens, w.shape[1], w.shape[0]))
 
 
 # ---- quantize / dequantize
