@@ -86,7 +86,7 @@ def _range(node: NodeView) -> Cost:
 # ---- data movement: no math, bytes as read
 COPY_OPS = (
     "Transpose Concat Split Expand Tile Pad Trilu DepthToSpace SpaceToDepth ReverseSequence "
-    "Compress MaxUnpool Col2Im CenterCropPad SplitToSequence ConcatFromSequence"
+    "Compress MaxUnpool Col2Im CenterCropPad ConcatFromSequence"
 ).split()
 
 
@@ -95,7 +95,15 @@ def _copy(node: NodeView) -> Cost:
     return Cost("copy")
 
 
-@register("Slice")
+def whole_sequence_shape(x_shape: tuple[int, ...], attrs: dict[str, Any]) -> tuple[int, ...]:
+    """A SplitToSequence's pieces together hold its input: priced as one tensor of its shape."""
+    return x_shape
+
+
+register("SplitToSequence", output_shape=whole_sequence_shape)(_copy)
+
+
+@register("Slice", "SequenceAt")  # SequenceAt: one piece of a SplitToSequence
 def _slice(node: NodeView) -> Cost:
     return Cost("copy", reads={0: node.out().nbytes})
 
