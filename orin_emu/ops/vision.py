@@ -94,7 +94,8 @@ def _window(node: NodeView) -> int:
     return math.prod(int(k) for k in node.attrs["kernel_shape"])
 
 
-@register("MaxPool", "AveragePool", "QLinearAveragePool", domains=("", MS))
+@register("QLinearAveragePool", domains=(MS,))
+@register("MaxPool", "AveragePool")
 def _pool(node: NodeView) -> Cost:
     """One compare (max) or add (average) per window tap per output element."""
     return Cost("pool", float(_window(node) * numel(node.out())))
@@ -105,7 +106,8 @@ def _lp_pool(node: NodeView) -> Cost:
     return Cost("pool", 2.0 * _window(node) * numel(node.out()))  # |x|^p and a sum per tap
 
 
-@register("GlobalAveragePool", "GlobalMaxPool", "QLinearGlobalAveragePool", domains=("", MS))
+@register("QLinearGlobalAveragePool", domains=(MS,))
+@register("GlobalAveragePool", "GlobalMaxPool")
 def _global_pool(node: NodeView) -> Cost:
     return Cost("reduce", float(numel(node.inp(0))))
 
