@@ -149,12 +149,16 @@ class SegmentedModel:
 
     def fallback_ops(self) -> list[tuple[str, str, str]]:
         """(graph file, node, op) of every node the memory-bound fallback prices (``ops.base``),
-        each graph file once (a scan of the graph's structure, not of its weights)."""
-        return [
-            (name, node, op)
-            for name in dict.fromkeys(self._files)
-            for node, op in fallback_ops(self.root / name)
-        ]
+        each graph file once (a scan of the graph's structure, disk cached by graph hash)."""
+        out = []
+        for name in dict.fromkeys(self._files):
+            key = make_key(kind="fallback", graph=self._file_sha(name))
+            found = self.cache.get(key, _fallback_scan)
+            if found is None:
+                found = {"fallback": [list(pair) for pair in fallback_ops(self.root / name)]}
+                self.cache.put(key, found)
+            out += [(name, node, op) for node, op in found["fallback"]]
+        return out
 
     # ---- helpers
     def _format(
@@ -171,15 +175,28 @@ class SegmentedModel:
         return get_format("fp16") if fmt is not None and seg.role in kept else fmt
 
     def _graph_sha(self, seg: SegmentSpec) -> str:
-        if seg.onnx not in self._sha:
-            self._sha[seg.onnx] = file_sha256(self.root / seg.onnx)
-        return self._sha[seg.onnx]
+        return self._file_sha(seg.onnx)
+
+    def _file_sha(self, onnx_file: str) -> str:
+        if onnx_file not in self._sha:
+            self._sha[onnx_file] = file_sha256(self.root / onnx_file)
+        return self._sha[onnx_file]
 
     def _relabel(self, kernels: list[Kernel], seg: SegmentSpec) -> list[Kernel]:
         """Segments sharing one graph file get their own name on its kernels."""
         if self._files.count(seg.onnx) == 1:
             return kernels
         return [dataclasses.replace(k, segment=seg.name) for k in kernels]
+
+
+def _fallback_scan(value: object) -> dict[str, list[list[str]]]:
+    """A cached fallback scan, {"fallback": [[node, op], ...]}; ValueError on anything else."""
+    pairs = value.get("fallback") if isinstance(value, dict) else None
+    if not isinstance(pairs, list) or not all(
+        isinstance(p, list) and len(p) == 2 and all(isinstance(x, str) for x in p) for p in pairs
+    ):
+        raise ValueError("a fallback scan is not {'fallback': [[node, op], ...]}")
+    return value
 
 
 def _reprice(nodes: list[OpNode], fmt: WeightFormat | None) -> list[OpNode]:

@@ -33,15 +33,16 @@ def graph(tmp_path):
 
 def priced(graph, cache_dir):
     model = SegmentedModel.from_onnx(graph, cache=DiskCache(cache_dir))
-    return model.kernels("single", seq=1, runtime=TRT), model.weight_bytes()
+    return model.kernels("single", seq=1, runtime=TRT), model.weight_bytes(), model.fallback_ops()
 
 
 def entries(cache_dir) -> dict[str, list]:
-    """Cache files by what they hold: kernel lists and weight byte counts."""
-    out = {"kernels": [], "weights": []}
+    """Cache files by what they hold: kernel lists, weight byte counts, fallback scans."""
+    out = {"kernels": [], "weights": [], "fallback": []}
     for path in cache_dir.rglob("*.json"):
         value = json.loads(path.read_text())["value"]
-        out["kernels" if isinstance(value, list) else "weights"].append(path)
+        kind = "fallback" if isinstance(value, dict) else "weights"
+        out["kernels" if isinstance(value, list) else kind].append(path)
     return out
 
 
@@ -67,6 +68,7 @@ DAMAGE = {
     "unknown-launch": ("kernels", first_kernel("launch_class", "warp-speed")),
     "negative-weights": ("weights", lambda n: -37_999 * 10**9),  # -37,999 GB, fits: true
     "string-weights": ("weights", lambda n: "big"),
+    "short-fallback-pair": ("fallback", lambda v: {"fallback": [["node-without-op"]]}),
 }
 
 
