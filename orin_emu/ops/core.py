@@ -31,6 +31,7 @@ VIEW_OPS = (
     "Dropout",
     "ConstantOfShape",
     "EyeLike",
+    "BitCast",
 )
 
 
@@ -52,6 +53,8 @@ POINTWISE_FLOPS: dict[str, float] = {
         "Tan Asin Acos Atan Sinh Cosh Asinh Acosh Atanh Celu Softsign Swish".split(), 4.0
     ),
     "Shrink": 2.0,
+    "SwiGLU": 6.0,  # SiLU (sigmoid ~4, a multiply) times the gate
+    **dict.fromkeys("HannWindow HammingWindow BlackmanWindow MelWeightMatrix".split(), 4.0),
     **dict.fromkeys("Cast CastLike".split(), 0.0),
     **dict.fromkeys("Exp Log Erf Tanh Sigmoid Sin Cos Softplus Elu Selu HardSwish".split(), 4.0),
     "HardSigmoid": 3.0,
@@ -78,7 +81,7 @@ def _rotary(node: NodeView) -> Cost:
     return Cost("elementwise", 3.0 * numel(node.out()))
 
 
-@register("Range", "CumSum")
+@register("Range", "CumSum", "CumProd")
 def _range(node: NodeView) -> Cost:
     return Cost("elementwise", float(numel(node.out())))
 
@@ -115,11 +118,18 @@ def _gather(node: NodeView) -> Cost:
     return Cost("gather", reads={0: min(data.nbytes, node.out().nbytes)})
 
 
-@register("ScatterND", "ScatterElements")
+@register("ScatterND", "ScatterElements", "Scatter")
 def _scatter(node: NodeView) -> Cost:
     """An in-place update (KV-cache write): reads and writes the updates, not the whole buffer."""
     updates = need(node, node.inp(2), "updates input")
     return Cost("copy", reads={0: updates.nbytes})
+
+
+@register("TensorScatter")
+def _tensor_scatter(node: NodeView) -> Cost:
+    """KV-cache write (opset 24): the update's rows land in place in the cache."""
+    update = need(node, node.inp(1), "update input")
+    return Cost("copy", reads={0: update.nbytes})
 
 
 # ---- reductions and normalisations
