@@ -10,8 +10,9 @@ Each entry builds a model at two sizes: ``standard`` (the published configuratio
 input, batch 1: what benchmarks/bench_real_graphs.py prices) and ``small`` (fewer layers and
 channels, a small input, the same operator set: what tests/orin_emu/test_real_graphs.py
 traces). The vision and detection models come from transformers (ResNet, MobileNetV2,
-EfficientNet, ViT, DETR): torchvision's only wheels for torch 2.13 here are CUDA builds that do
-not load beside the CPU torch the project installs.
+EfficientNet, ViT, DETR) and MobileNetV3-Large is defined here from its paper: torchvision's
+only wheels for torch 2.13 here are CUDA builds that do not load beside the CPU torch the
+project installs.
 """
 
 from __future__ import annotations
@@ -68,6 +69,72 @@ def _mobilenet_v2(size: str):
 
     cfg = t.MobileNetV2Config(depth_multiplier=1.0 if size == "standard" else 0.35)
     return t.MobileNetV2ForImageClassification(cfg), _image(size)
+
+
+# MobileNetV3-Large's blocks (Howard et al. 2019, Table 1; torchvision's table): kernel,
+# expansion, output channels, squeeze-excite, hard-swish (else ReLU), stride
+MOBILENET_V3_LARGE = (
+    (3, 16, 16, False, False, 1), (3, 64, 24, False, False, 2), (3, 72, 24, False, False, 1),
+    (5, 72, 40, True, False, 2), (5, 120, 40, True, False, 1), (5, 120, 40, True, False, 1),
+    (3, 240, 80, False, True, 2), (3, 200, 80, False, True, 1), (3, 184, 80, False, True, 1),
+    (3, 184, 80, False, True, 1), (3, 480, 112, True, True, 1), (3, 672, 112, True, True, 1),
+    (5, 672, 160, True, True, 2), (5, 960, 160, True, True, 1), (5, 960, 160, True, True, 1),
+)  # fmt: skip
+MOBILENET_V3_SMALL_TEST = (0, 3, 6, 11)  # ReLU, SE + ReLU, hard-swish, SE + hard-swish
+
+
+def _mobilenet_v3_large(size: str):
+    """MobileNetV3-Large as the paper defines it (transformers has no MobileNetV3): depthwise
+    inverted residuals, squeeze-excite with hard-sigmoid, hard-swish."""
+    from torch import nn
+
+    def conv_bn(cin, cout, k=1, stride=1, groups=1, act=None):
+        layers = [nn.Conv2d(cin, cout, k, stride, k // 2, groups=groups, bias=False),
+                  nn.BatchNorm2d(cout)]  # fmt: skip
+        return nn.Sequential(*layers, *([act()] if act else []))
+
+    class SqueezeExcite(nn.Module):
+        def __init__(self, ch):
+            super().__init__()
+            mid = max(8, (ch // 4 + 4) // 8 * 8)
+            self.fc = nn.Sequential(nn.AdaptiveAvgPool2d(1), nn.Conv2d(ch, mid, 1), nn.ReLU(),
+                                    nn.Conv2d(mid, ch, 1), nn.Hardsigmoid())  # fmt: skip
+
+        def forward(self, x):
+            return x * self.fc(x)
+
+    class Block(nn.Module):
+        def __init__(self, cin, k, exp, cout, se, hs, stride):
+            super().__init__()
+            act = nn.Hardswish if hs else nn.ReLU
+            layers = [conv_bn(cin, exp, act=act)] if exp != cin else []
+            layers += [conv_bn(exp, exp, k, stride, groups=exp, act=act)]
+            layers += [SqueezeExcite(exp)] if se else []
+            self.body = nn.Sequential(*layers, conv_bn(exp, cout))
+            self.residual = stride == 1 and cin == cout
+
+        def forward(self, x):
+            return x + self.body(x) if self.residual else self.body(x)
+
+    picked = MOBILENET_V3_LARGE
+    if size != "standard":
+        picked = tuple(MOBILENET_V3_LARGE[i] for i in MOBILENET_V3_SMALL_TEST)
+    blocks, cin = [], 16
+    for k, exp, cout, se, hs, stride in picked:
+        blocks.append(Block(cin, k, exp, cout, se, hs, stride))
+        cin = cout
+    model = nn.Sequential(
+        conv_bn(3, 16, 3, 2, act=nn.Hardswish),
+        *blocks,
+        conv_bn(cin, 960, act=nn.Hardswish),
+        nn.AdaptiveAvgPool2d(1),
+        nn.Flatten(),
+        nn.Linear(960, 1280),
+        nn.Hardswish(),
+        nn.Dropout(0.2),
+        nn.Linear(1280, 1000),
+    )
+    return model, _image(size)
 
 
 def _efficientnet_b0(size: str):
@@ -161,6 +228,7 @@ REAL_GRAPHS = (
     RealGraph("resnet-18", _resnet("basic", [2, 2, 2, 2]), "224x224"),
     RealGraph("resnet-50", _resnet("bottleneck", [3, 4, 6, 3]), "224x224"),
     RealGraph("mobilenet-v2", _mobilenet_v2, "224x224"),
+    RealGraph("mobilenet-v3-large", _mobilenet_v3_large, "224x224"),
     RealGraph("efficientnet-b0", _efficientnet_b0, "224x224"),
     RealGraph("vit-b-16", _vit_b16, "224x224"),
     RealGraph("detr-resnet-50", _detr, "800x800"),
