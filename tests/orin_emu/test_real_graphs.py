@@ -1,4 +1,4 @@
-"""Real graphs (``real_graphs.REAL_GRAPHS``: ResNet-18/50, MobileNetV2, EfficientNet-B0,
+"""Real graphs (``real_graphs.REAL_GRAPHS``: ResNet-18/50, MobileNetV2/V3, EfficientNet-B0,
 ViT-B/16, DETR, BERT, a Whisper encoder, GPT-2) at their small sizes: each is traced with no op
 left to the fallback, lowered for every runtime into kinds the fusion pass knows, and priced."""
 
