@@ -43,6 +43,11 @@ ANCHORS = {"gemm", "conv", "attention"}
 REDUCTIONS = {"reduce", "norm", "softmax"}
 POINTWISE = {"elementwise", "quant", "copy"}
 WEIGHT_FOLDED = {"BatchNormalization"}  # per-channel affine folded into a producer's weights
+# kernels of their own (nothing fuses into a producer through them; pointwise consumers fuse
+# into them as an epilogue under tensorrt/mlc): pooling, depthwise stencils, resampling,
+# gathers, sort/select, FFTs, standalone dequantize, and ops priced by ops.fallback
+STANDALONE = {"pool", "stencil", "resample", "gather", "select", "fft", "dequant", "fallback"}
+KINDS = ANCHORS | REDUCTIONS | POINTWISE | STANDALONE | {"view"}  # every kind lowering knows
 # fused attention reads Q/K/V in any layout and slice of a packed QKV, and GQA heads natively
 LAYOUT_OPS = {"Transpose", "Expand", "Gather", "Slice"}
 LAUNCH_CLASS = {"gemm": "gemm", "conv": "gemm", "attention": "attention"}  # else "default"
@@ -196,12 +201,13 @@ def _units(nodes: Sequence[OpNode], fused: bool, split_nf4: bool, engine: bool) 
 
 
 def _folds(node: OpNode, producer_kind: dict[str, str], readers: dict[str, list[str]]) -> bool:
-    """An inference BatchNormalization on the sole output use of a conv/GEMM: the builder scales
-    that op's weights and bias by it once, so it runs as nothing (the weights keep their size)."""
+    """An inference BatchNormalization on the sole output use of a conv (depthwise too) or GEMM:
+    the builder scales that op's weights and bias by it once, so it runs as nothing (the
+    weights keep their size)."""
     if node.op_type not in WEIGHT_FOLDED or not node.inputs:
         return False
     x = node.inputs[0].name
-    return producer_kind.get(x) in ("conv", "gemm") and len(readers.get(x, ())) == 1
+    return producer_kind.get(x) in ("conv", "stencil", "gemm") and len(readers.get(x, ())) == 1
 
 
 def _noop_cast(node: OpNode) -> bool:
