@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from collections.abc import Callable
 from dataclasses import replace
@@ -25,7 +24,13 @@ from typing import Any
 
 from orin_emu.atomic import atomic_write
 from orin_emu.errors import EmuError
-from orin_emu.hardware import EFFICIENCY_PATH, GpuEfficiency, KernelTable, default_efficiency
+from orin_emu.hardware import (
+    EFFICIENCY_PATH,
+    LAUNCH_CLASSES,
+    GpuEfficiency,
+    KernelTable,
+    default_efficiency,
+)
 from orin_emu.ir import Kernel
 from orin_emu.power import (
     Activity,
@@ -253,9 +258,10 @@ HARDWARE_POINTS: dict[str, Predictor] = {
 # --- fitting ---------------------------------------------------------------------------------
 
 ASSUMED_GPU = {
-    "launch_us.default": (
-        5.0,
-        "assumption: non-GEMM kernels pay the GEMM launch latency (launch-gemm)",
+    "gemv_m_max": (
+        4,
+        "assumption: GEMMs of up to 4 rows run as CUDA-core GEMVs (TensorRT-LLM's weight-only "
+        "batched GEMV takes m < 5; cuBLAS/MLC GEMV at m = 1): FP32 FMAs, no tensor-core tiles",
     ),
     "tile_m_min": (16, "assumption: smallest tensor-core CTA tile height (mma m16n8k16)"),
     "tile_m_max": (128, "assumption: cuBLAS/CUTLASS Ampere default 128x128 CTA tile"),
@@ -297,25 +303,40 @@ def _with_compute(e: GpuEfficiency, i: int, x: float) -> GpuEfficiency:
     return replace(e, compute_eff=tuple(ce))
 
 
-def _dram_eff(e: GpuEfficiency) -> tuple[float, float]:
-    """Efficiencies that reproduce the read bench and the streaming-kernel efficiency exactly."""
+def _dram_eff(e: GpuEfficiency) -> GpuEfficiency:
+    """Per DRAM class: matrix kernels reproduce the streaming-kernel efficiency, the rest
+    (the read bench is a one-pass reduction) the read bench, each exactly."""
 
-    def make(x: float) -> GpuEfficiency:
-        return replace(e, dram_eff=x)
+    def make(i: int) -> Callable[[float], GpuEfficiency]:
+        return lambda x: replace(e, dram_eff=tuple(x if j == i else d for j, d in
+                                                   enumerate(e.dram_eff)))  # fmt: skip
 
-    read = _solve(predict_dram_read_gbs, measured("dram-read-bw"), make)
-    return read, _solve(predict_stream_eff, measured("dram-eff"), make)
+    stream = _solve(predict_stream_eff, measured("dram-eff"), make(0))
+    read = _solve(predict_dram_read_gbs, measured("dram-read-bw"), make(1))
+    return replace(e, dram_eff=(stream, read))
 
 
 def _compute_eff(e: GpuEfficiency, i: int, predict: Callable, target: float) -> GpuEfficiency:
     return _with_compute(e, i, _solve(predict, target, lambda x: _with_compute(e, i, x)))
 
 
-DRAM_HOW = (
-    "the raw 2 GB read bench needs {read:.4f} of peak, the operator model's streaming-kernel "
-    "efficiency is {stream:.4f}; both describe one kernel streaming DRAM and nothing in the "
-    "calibration set separates them, so one efficiency is fitted as their geometric mean, "
-    "holding both points within the same relative error (about 8%)"
+DRAM_HOW = {
+    "stream": "matrix kernels (GEMM/GEMV, conv, attention: tiled, vectorised, many loads in "
+    "flight) stream weights at the operator model's streaming-kernel efficiency, predicted "
+    "on a batch-1 FP16 GEMV over a {n}^2 weight (shape assumed)",
+    "default": "every other kernel (elementwise, norms, reductions: one pass, a load or two "
+    "per thread) at the raw 2 GB read bench's efficiency; the two points disagree by 17%, "
+    "and the split by kernel class is the one the calibration set can separate (no point "
+    "varies transfer size at a fixed kernel kind)",
+}
+LAUNCH_HOW = (
+    "{us} us at {mhz} MHz (AGX 64GB MAXN top clock) held in GPU cycles: the front end "
+    "fetching and starting a grid and the previous grid draining run on the GPU clock"
+)
+MIXED_HOW = (
+    "FP16 tensor-core GEMMs reading sub-16-bit weights dequantize them in the main loop; "
+    "fitted on the GPU time of the prefill's kernels (the host enqueue overlaps it); "
+    "NF4 fused and w8a16 kernels assumed to pay the same factor (not in the calibration set)"
 )
 FP16_HOW = (
     "midpoint {mid} TFLOPS on a {n}^3 GEMM (shape assumed); consistent with the operator "
@@ -325,21 +346,34 @@ FP16_HOW = (
 
 def fit_gpu() -> dict[str, dict[str, Any]]:
     """Efficiencies of the shared sm_87 model from the AGX 64GB microbenchmarks."""
+    from orin_emu.runtime_fit import CONTEXT_POINT, predict_prefill_gpu_rate
+
     bf16_mid, fma_mid = sum(measured("bf16-gemm")) / 2, sum(measured("fp32-fma")) / 2
+    profile, mode = _agx64()
+    mhz = profile.mode(mode).gpu_max_mhz
     launch_us = (measured("launch-gemm"), measured("launch-attn"))
-    assumed = {k: v for k, (v, _) in ASSUMED_GPU.items() if k != "launch_us.default"}
+    launch_us = (*launch_us, launch_us[0])  # default: assumed at the GEMM latency
     e = GpuEfficiency(
         compute_eff=(1.0, 1.0, 1.0),
-        dram_eff=1.0,
-        launch_s=tuple(t * 1e-6 for t in (*launch_us, ASSUMED_GPU["launch_us.default"][0])),
-        **assumed,
+        dram_eff=(1.0, 1.0),
+        launch_cycles=tuple(us * mhz for us in launch_us),
+        mixed_input_eff=1.0,
+        **{k: v for k, (v, _) in ASSUMED_GPU.items()},
     )
     for _ in range(4):  # each bench is dominated by one term; a few rounds make all consistent
-        read, stream = _dram_eff(e)
-        e = replace(e, dram_eff=math.sqrt(read * stream))
+        e = _dram_eff(e)
         e = _compute_eff(e, 0, predict_gemm_tflops, bf16_mid)
         e = _compute_eff(e, 2, predict_fma_tflops, fma_mid)
+    context_rate = CONTEXT_POINT.prompt_tokens / (measured(CONTEXT_POINT.id) * 1e-3)
+    mixed = _solve(predict_prefill_gpu_rate, context_rate,
+                   lambda x: replace(e, mixed_input_eff=x))  # fmt: skip
     fp16, _, fp32 = e.compute_eff
+    fitted = zip(LAUNCH_CLASSES[:2], ("launch-gemm", "launch-attn"), launch_us, e.launch_cycles,
+                 strict=False)  # the third class, default, is assumed  # fmt: skip
+    launch = {
+        f"launch_cycles.{c}": _entry(cyc, fitted_to=pt, how=LAUNCH_HOW.format(us=us, mhz=mhz))
+        for c, pt, us, cyc in fitted
+    }
     out = {
         "compute_eff.fp16": _entry(
             fp16, fitted_to="bf16-gemm", how=FP16_HOW.format(mid=bf16_mid, n=GEMM_SIZE)
@@ -348,13 +382,18 @@ def fit_gpu() -> dict[str, dict[str, Any]]:
             fp16, assumption="not in the calibration set: taken at the FP16 GEMM efficiency"
         ),
         "compute_eff.fp32": _entry(fp32, fitted_to="fp32-fma", how=f"midpoint {fma_mid} TFLOPS"),
-        "dram_eff": _entry(
-            e.dram_eff,
-            fitted_to="dram-read-bw, dram-eff",
-            how=DRAM_HOW.format(read=read, stream=stream),
+        "dram_eff.stream": _entry(
+            e.dram_eff[0], fitted_to="dram-eff", how=DRAM_HOW["stream"].format(n=GEMV_N)
         ),
-        "launch_us.gemm": _entry(launch_us[0], fitted_to="launch-gemm"),
-        "launch_us.attention": _entry(launch_us[1], fitted_to="launch-attn"),
+        "dram_eff.default": _entry(
+            e.dram_eff[1], fitted_to="dram-read-bw", how=DRAM_HOW["default"]
+        ),
+        **launch,
+        "launch_cycles.default": _entry(
+            e.launch_cycles[2],
+            assumption="assumption: non-GEMM kernels pay the GEMM launch latency (launch-gemm)",
+        ),
+        "mixed_input_eff": _entry(mixed, fitted_to=CONTEXT_POINT.id, how=MIXED_HOW),
     }
     out.update({k: _entry(v, assumption=why) for k, (v, why) in ASSUMED_GPU.items()})
     return dict(sorted(out.items()))

@@ -1,10 +1,15 @@
 """Kernel pricing: an LLMCompass-style roofline over the profile's SMs, clock and DRAM.
 
-time = launch latency(launch_class) + smooth_max(compute time, memory time), where
-  compute time = FLOPs / (flops_per_sm_per_clock[pipe] * sm_online * clock * eff[pipe] * q),
-    q = tile quantisation x wave quantisation of a GEMM's output tiles over the SMs online
-    (a batch-1 GEMV fills 1 of 16 rows of its smallest tile, so it is DRAM-bound, as measured);
-  memory time = DRAM bytes / (dram_bw * dram_eff * dram_share) + L2-served bytes / L2 bandwidth.
+time = launch cycles(launch_class) / clock + smooth_max(compute time, memory time), where
+  compute time = FLOPs / (flops_per_sm_per_clock[pipe] * sm_online * clock * eff[pipe] * q * x),
+    q = tile quantisation x wave quantisation of a GEMM's output tiles over the SMs online;
+    a GEMV (M <= gemv_m_max) runs on the FP32 CUDA cores with q = 1 (no tensor-core tiles);
+    x = mixed_input_eff for a tensor-core GEMM whose FP16 math reads sub-16-bit weights
+    (w4a16, fused NF4, w8a16: the weights are dequantized in the main loop), else 1;
+  memory time = DRAM bytes / (dram_bw * dram_eff[class] * dram_share) + L2 bytes / L2 bandwidth,
+    class "stream" for matrix kernels (tiled, many loads in flight), "default" for the rest.
+The launch latency is GPU work (the front end fetching and starting the grid, the previous
+grid draining), so it is counted in GPU cycles and grows as the GPU clock falls.
 L2 reuse (assumption, documented in gpu_efficiency.json): activation inputs written by the
 immediately preceding kernel are read from L2 when they fit in ``l2_reuse_frac`` of the L2.
 Efficiencies come from orin_emu/data/gpu_efficiency.json (fitted by orin_emu.calibration).
@@ -33,12 +38,17 @@ LAUNCH_CLASSES = ("gemm", "attention", "default")
 TENSOR_KINDS = frozenset({"gemm", "attention", "conv"})  # run on tensor cores (fp16/int8)
 FREE_KINDS = frozenset({"view"})  # never launched
 FP32_PIPE = COMPUTE_DTYPES.index("fp32")
+FP16_PIPE = COMPUTE_DTYPES.index("fp16")
+DRAM_CLASSES = ("stream", "default")  # matrix kernels (TENSOR_KINDS) | everything else
 
 
-def pipe_of(kernel: Kernel) -> str:
+def pipe_of(kernel: Kernel, eff: GpuEfficiency | None = None) -> str:
     """The math pipe a kernel runs on: matrix kinds on tensor cores in their compute dtype,
-    everything else on the FP32 CUDA cores (the rule ``KernelTable`` prices by)."""
-    return kernel.compute_dtype if kernel.kind in TENSOR_KINDS else COMPUTE_DTYPES[FP32_PIPE]
+    GEMVs and everything else on the FP32 CUDA cores (the rule ``KernelTable`` prices by)."""
+    m = kernel.gemm_mnk[0] if kernel.gemm_mnk else None
+    gemv = m is not None and m <= (eff or default_efficiency()).gemv_m_max
+    tensor = kernel.kind in TENSOR_KINDS and not gemv
+    return kernel.compute_dtype if tensor else COMPUTE_DTYPES[FP32_PIPE]
 
 
 @dataclass(frozen=True)
@@ -46,8 +56,10 @@ class GpuEfficiency:
     """sm_87 efficiencies shared by all Orin modules (same SM, same memory controller)."""
 
     compute_eff: tuple[float, ...]  # per COMPUTE_DTYPES: fraction of peak on a large aligned kernel
-    dram_eff: float  # achieved / peak DRAM bandwidth of a streaming kernel
-    launch_s: tuple[float, ...]  # per LAUNCH_CLASSES: GPU-side launch latency
+    dram_eff: tuple[float, ...]  # per DRAM_CLASSES: achieved / peak DRAM bandwidth
+    launch_cycles: tuple[float, ...]  # per LAUNCH_CLASSES: GPU-side launch latency in GPU cycles
+    mixed_input_eff: float  # compute factor of a tensor-core GEMM dequantizing its weights
+    gemv_m_max: int  # GEMMs with at most this many rows run as CUDA-core GEMVs
     tile_m_min: int  # smallest CTA tile height a GEMM heuristic picks (M rounds up to it)
     tile_m_max: int
     tile_n: int
@@ -59,8 +71,10 @@ class GpuEfficiency:
         v = {k: e["value"] for k, e in gpu.items()}
         return cls(
             compute_eff=tuple(v[f"compute_eff.{d}"] for d in COMPUTE_DTYPES),
-            dram_eff=v["dram_eff"],
-            launch_s=tuple(v[f"launch_us.{c}"] * 1e-6 for c in LAUNCH_CLASSES),
+            dram_eff=tuple(v[f"dram_eff.{c}"] for c in DRAM_CLASSES),
+            launch_cycles=tuple(v[f"launch_cycles.{c}"] for c in LAUNCH_CLASSES),
+            mixed_input_eff=v["mixed_input_eff"],
+            gemv_m_max=int(v["gemv_m_max"]),
             tile_m_min=int(v["tile_m_min"]),
             tile_m_max=int(v["tile_m_max"]),
             tile_n=int(v["tile_n"]),
@@ -81,8 +95,8 @@ class _Priced:
     flops_per_cycle: np.ndarray  # achievable FLOPs per GPU clock cycle, per kernel
     dram_bytes: np.ndarray
     l2_bytes: np.ndarray
-    launch_s: np.ndarray
-    dram_bps: float  # effective DRAM bytes/s at dram_share 1
+    launch_cycles: np.ndarray
+    dram_bps: np.ndarray  # effective DRAM bytes/s at dram_share 1, per kernel
     l2_bytes_per_cycle: float
     pj_per_flop: np.ndarray
 
@@ -106,14 +120,18 @@ class KernelTable:
         self.bytes_written = np.array([k.bytes_written for k in kernels], dtype=np.float64)
         self.weight_bytes = np.array([k.weight_bytes for k in kernels], dtype=np.float64)
         self.launched = np.array([k.kind not in FREE_KINDS for k in kernels], dtype=bool)
-        dtype = _index([k.compute_dtype for k in kernels], COMPUTE_DTYPES, "compute_dtype", names)
-        tensor = np.array([k.kind in TENSOR_KINDS for k in kernels], dtype=bool)
-        self.pipe = np.where(tensor, dtype, FP32_PIPE)  # non-matrix kernels run on CUDA cores
+        self.dtype = _index(
+            [k.compute_dtype for k in kernels], COMPUTE_DTYPES, "compute_dtype", names
+        )
+        self.tensor = np.array([k.kind in TENSOR_KINDS for k in kernels], dtype=bool)
         self.launch_class = _index(
             [k.launch_class for k in kernels], LAUNCH_CLASSES, "launch_class", names
         )
         mnk = np.array([k.gemm_mnk or (0, 0, 0) for k in kernels], dtype=np.float64).reshape(-1, 3)
         self.m, self.n, self.k = mnk.T
+        # bits per stored weight element: < 16 means the GEMM dequantizes its weights
+        elements = np.maximum(self.n * self.k, 1.0)
+        self.sub16_weights = (self.m > 0) & (self.weight_bytes * 8.0 < 16.0 * elements)
         self.l2_candidate = _producer_bytes(kernels)
         self._priced: dict[tuple, _Priced] = {}
 
@@ -162,7 +180,7 @@ class KernelTable:
         memory = pr.dram_bytes / (pr.dram_bps * dram_share) + pr.l2_bytes / (
             pr.l2_bytes_per_cycle * hz
         )
-        return pr.launch_s, compute, memory
+        return pr.launch_cycles / hz, compute, memory
 
     def energy_j(
         self,
@@ -197,9 +215,14 @@ class KernelTable:
 
     def _price_static(self, profile: Profile, mode: PowerMode, eff: GpuEfficiency) -> _Priced:
         sm = mode.sm_online
+        gemv = (self.m > 0) & (self.m <= eff.gemv_m_max)
+        on_tensor = self.tensor & ~gemv
+        pipe = np.where(on_tensor, self.dtype, FP32_PIPE)  # the rule ``pipe_of`` states
         peak = np.array([profile.flops_per_sm_per_clock[d] for d in COMPUTE_DTYPES])
-        rate = peak[self.pipe] * sm * np.asarray(eff.compute_eff)[self.pipe]
-        rate = rate * self._quantisation(sm, eff)
+        rate = peak[pipe] * sm * np.asarray(eff.compute_eff)[pipe]
+        mixed = on_tensor & self.sub16_weights & (self.dtype == FP16_PIPE)
+        rate = rate * np.where(on_tensor, self._quantisation(sm, eff), 1.0)
+        rate = rate * np.where(mixed, eff.mixed_input_eff, 1.0)
         l2_hit = np.where(
             self.l2_candidate <= profile.l2_bytes * eff.l2_reuse_frac, self.l2_candidate, 0.0
         )
@@ -209,10 +232,12 @@ class KernelTable:
             flops_per_cycle=rate,
             dram_bytes=self.bytes_read - l2_hit + self.bytes_written,
             l2_bytes=l2_hit,
-            launch_s=np.where(self.launched, np.asarray(eff.launch_s)[self.launch_class], 0.0),
-            dram_bps=mode.dram_bw_gbs * 1e9 * eff.dram_eff,
+            launch_cycles=np.where(
+                self.launched, np.asarray(eff.launch_cycles)[self.launch_class], 0.0
+            ),
+            dram_bps=mode.dram_bw_gbs * 1e9 * np.where(self.tensor, *eff.dram_eff),
             l2_bytes_per_cycle=profile.l2_bytes_per_sm_per_clock * sm,
-            pj_per_flop=pj[self.pipe],
+            pj_per_flop=pj[pipe],
         )
 
     def _quantisation(self, sm: int, eff: GpuEfficiency) -> np.ndarray:

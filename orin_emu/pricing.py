@@ -179,7 +179,8 @@ class ChunkPricer:
             table, launched = self._table(p)
             times = table.times_s(self.profile, self.mode, clock, share)
             energy = table.energy_j(self.profile, self.mode, clock, times)
-            times = np.where(launched, times + self.runtime.gpu_gap_us * 1e-6, 0.0)
+            gap_s = self.runtime.gpu_gap_cycles / (clock * 1e6)  # GPU-side: cycles at the clock
+            times = np.where(launched, times + gap_s, 0.0)
             self._priced[key] = (times, np.where(launched, energy, 0.0))
         return self._priced[key]
 

@@ -40,7 +40,8 @@ NF4_KERNELS = ("bnb", "fused")
 
 @dataclass(frozen=True)
 class Runtime:
-    """Host-side behaviour of one inference runtime (times in microseconds at REF_CPU_MHZ)."""
+    """Host-side behaviour of one inference runtime (times in microseconds at REF_CPU_MHZ; the
+    one GPU-side number, ``gpu_gap_cycles``, in GPU cycles)."""
 
     name: str
     launch_us: float  # CPU time of one kernel launch (driver call) by this runtime
@@ -50,8 +51,12 @@ class Runtime:
     sync_us: float  # CPU cost of a device-to-host copy + stream sync of a few bytes
     fuses: bool  # fuses epilogues, norms, attention and QDQ (a prebuilt graph); else 1 op/kernel
     own_nf4_kernels: bool = False  # dequantizes 4-bit inside its own GEMMs (no bitsandbytes)
-    gpu_gap_us: float = 0.0  # GPU idle between dependent kernels beyond the HW launch latency
-    token_us: float = 0.0  # host work per decoded token (sampling, stop check, detokenise)
+    # GPU idle between dependent kernels beyond the HW launch latency: GPU-side (the front end
+    # resolving the dependency and ramping the next grid), so in GPU cycles, not microseconds
+    gpu_gap_cycles: float = 0.0
+    # host work per decoded token (sampling, stop check, detokenise, the sync), CPU-side: in
+    # microseconds at REF_CPU_MHZ like every host cost here; its GPU kernels are in the graph
+    token_us: float = 0.0
     fp16_roles: frozenset[str] = FP16_ROLES  # roles kept FP16 under any --precision
     source: str = ""
 
@@ -118,7 +123,7 @@ RUNTIMES.register(
         fuses=True,
         own_nf4_kernels=True,
         fp16_roles=frozenset(),
-        source="assumed: TVM packed call 2 us + launch; gpu_gap_us, token_us fitted",
+        source="assumed: TVM packed call 2 us + launch; gpu_gap_cycles, token_us fitted",
     )
 )
 

@@ -2,7 +2,7 @@
 
 The hardware model's microbenchmark and power points and the emulator's end-to-end decode
 points (``orin_emu.runtime_fit``) share one registry. ``--fit-runtime`` refits the runtime
-parameters (runtime_fit.json); ``--refresh-graphs`` re-exports the decode models' weightless
+parameters (runtime_fit.json); ``--refresh-graphs`` re-exports the end-to-end models' weightless
 graphs that orin_emu ships for those points (after an exporter change).
 """
 
@@ -18,11 +18,11 @@ from pathlib import Path
 def refresh_graphs() -> list[Path]:
     """Re-export the decode-point architectures into orin_emu's data folder."""
     from edgenav.export import export_segments
-    from orin_emu.runtime_fit import DECODE_POINTS, GRAPHS_DIR
+    from orin_emu.runtime_fit import GRAPH_ARCHS, GRAPHS_DIR
 
     written = []
     GRAPHS_DIR.mkdir(parents=True, exist_ok=True)
-    for arch in sorted(set(DECODE_POINTS.values())):
+    for arch in GRAPH_ARCHS:
         with tempfile.TemporaryDirectory(dir=GRAPHS_DIR) as tmp:
             manifest = export_segments(arch, Path(tmp) / "export", weightless=True)
             staged = Path(tmp) / "staged"

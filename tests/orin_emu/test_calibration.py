@@ -87,9 +87,11 @@ def test_report_rows_for_given_predictors():
 
 
 def test_every_calibration_point_has_one_predictor():
-    """The hardware and decode predictors together cover the calibration set, once each."""
+    """The hardware and end-to-end predictors together cover the calibration set, once each."""
+    from orin_emu.runtime_fit import POINTS
+
     ids = set(cal.predictors())
-    assert len(ids) == len(cal.HARDWARE_POINTS) + 3
+    assert len(ids) == len(cal.HARDWARE_POINTS) + len(POINTS)
     assert {cal.split_id(i)[0] for i in ids} == set(cal.calibration_points())
 
 

@@ -21,14 +21,18 @@ def times(kernels, clock=1300.0, share=1.0, profile=AGX, mode=MAXN):
     return KernelTable(kernels).times_s(profile, mode, clock, share)
 
 
+def launch_s(clock=1300.0, launch_class=0):
+    return default_efficiency().launch_cycles[launch_class] / (clock * 1e6)
+
+
 def test_gemv_is_memory_bound_and_scales_with_bytes():
     t1, t2 = times([gemm_kernel(1, 4096, 4096), gemm_kernel(1, 4096, 8192)])
-    launch = default_efficiency().launch_s[0]
+    launch = launch_s()
     assert (t2 - launch) / (t1 - launch) == pytest.approx(2.0, rel=0.01)
     # achieved bandwidth is the fitted DRAM efficiency of the peak, not the tensor roofline
     k = gemm_kernel(1, 8192, 8192)
     gbs = (k.bytes_read + k.bytes_written) / times([k])[0] / 1e9
-    assert gbs == pytest.approx(MAXN.dram_bw_gbs * default_efficiency().dram_eff, rel=0.02)
+    assert gbs == pytest.approx(MAXN.dram_bw_gbs * default_efficiency().dram_eff[0], rel=0.02)
 
 
 def test_large_gemm_is_compute_bound_and_scales_with_flops():
@@ -47,7 +51,7 @@ def test_lower_clock_slows_compute_bound_not_memory_bound():
 
 def test_dram_share_half_doubles_memory_bound_time():
     k = gemm_kernel(1, 8192, 8192)
-    launch = default_efficiency().launch_s[0]
+    launch = launch_s()
     full, half = times([k], share=1.0)[0], times([k], share=0.5)[0]
     assert (half - launch) / (full - launch) == pytest.approx(2.0, rel=0.01)
     with pytest.raises(EmuError, match="dram_share"):
@@ -145,3 +149,54 @@ def test_more_bytes_never_faster(nbytes, scale):
     ]
     ta, tb = times(ks)
     assert ta < tb
+
+
+# --- issue 10: clock-scaled launch, CUDA-core GEMV, mixed-input GEMMs, DRAM by kernel class ---
+W15 = AGX.mode("15W")
+
+
+def w4_gemm(m: int, n: int = 8192, k: int = 8192) -> Kernel:
+    """A GEMM reading 4-bit weights (0.5 B each + one FP16 scale per 128), FP16 math."""
+    weight = n * k / 2 + 2 * n * k / 128
+    return Kernel("w4", "gemm", 2.0 * m * n * k, weight + 2 * m * k, 2 * m * n, weight,
+                  gemm_mnk=(m, n, k), launch_class="gemm")  # fmt: skip
+
+
+def test_launch_latency_is_gpu_cycles_so_it_grows_at_15w_clocks():
+    empty = Kernel("e", "gemm", 0, 0, 0, 0, launch_class="gemm")
+    maxn, low = times([empty]), times([empty], W15.gpu_max_mhz, mode=W15)
+    assert maxn[0] == pytest.approx(5e-6)  # the fitted 5 us at the MAXN clock
+    assert low[0] / maxn[0] == pytest.approx(MAXN.gpu_max_mhz / W15.gpu_max_mhz)
+
+
+def test_batch1_gemv_stays_memory_bound_at_low_clocks():
+    """GEMVs run on CUDA cores (no 1-of-16-rows tensor tiles): on the 15W mode's 6 SMs at its
+    408 MHz top clock a 4-bit GEMV is still DRAM-bound, an FP16 one even at 306 MHz."""
+    _, compute, memory = KernelTable([w4_gemm(1)]).components_s(AGX, W15, W15.gpu_max_mhz)
+    assert compute[0] < memory[0]
+    _, compute, memory = KernelTable([gemm_kernel(1, 8192, 8192)]).components_s(AGX, W15, 306.0)
+    assert compute[0] < 0.5 * memory[0]
+
+
+def test_mixed_input_gemm_pays_the_fitted_factor_on_compute_only():
+    eff = default_efficiency()
+    assert 0.5 < eff.mixed_input_eff < 1.0
+    fp16, w4 = gemm_kernel(512, 4096, 4096), w4_gemm(512, 4096, 4096)
+    c_fp16 = KernelTable([fp16]).components_s(AGX, MAXN, 1300.0)[1][0]
+    c_w4 = KernelTable([w4]).components_s(AGX, MAXN, 1300.0)[1][0]
+    assert c_w4 == pytest.approx(c_fp16 / eff.mixed_input_eff)
+    # one token: a CUDA-core GEMV, no tensor-core tiles and no mixed-input factor
+    g_fp16, g_w4 = (KernelTable([k]).components_s(AGX, MAXN, 1300.0)[1][0]
+                    for k in (gemm_kernel(1, 4096, 4096), w4_gemm(1, 4096, 4096)))  # fmt: skip
+    assert g_w4 == pytest.approx(g_fp16)
+
+
+def test_dram_efficiency_by_kernel_class():
+    """Matrix kernels stream at the fitted streaming efficiency, others at the read bench's."""
+    nbytes = 1 << 30
+    stream = Kernel("s", "attention", 0, nbytes, 0, 0)
+    plain = Kernel("p", "elementwise", 0, nbytes, 0, 0)
+    memory = KernelTable([stream, plain]).components_s(AGX, MAXN, 1300.0)[2]
+    stream_eff, default_eff = default_efficiency().dram_eff
+    assert memory[1] / memory[0] == pytest.approx(stream_eff / default_eff)
+    assert stream_eff > default_eff
