@@ -129,9 +129,10 @@ class KernelTable:
         )
         mnk = np.array([k.gemm_mnk or (0, 0, 0) for k in kernels], dtype=np.float64).reshape(-1, 3)
         self.m, self.n, self.k = mnk.T
-        # bits per stored weight element: < 16 means the GEMM dequantizes its weights
-        elements = np.maximum(self.n * self.k, 1.0)
-        self.sub16_weights = (self.m > 0) & (self.weight_bytes * 8.0 < 16.0 * elements)
+        # bits per stored weight element: under 16 means the GEMM dequantizes its weights
+        # (an activation x activation product has no weight bytes and is not mixed-input)
+        bits = 8.0 * self.weight_bytes / np.maximum(self.n * self.k, 1.0)
+        self.sub16_weights = (self.m > 0) & (self.weight_bytes > 0) & (bits < 16.0)
         self.l2_candidate = _producer_bytes(kernels)
         self._priced: dict[tuple, _Priced] = {}
 

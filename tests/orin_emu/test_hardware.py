@@ -189,6 +189,10 @@ def test_mixed_input_gemm_pays_the_fitted_factor_on_compute_only():
     g_fp16, g_w4 = (KernelTable([k]).components_s(AGX, MAXN, 1300.0)[1][0]
                     for k in (gemm_kernel(1, 4096, 4096), w4_gemm(1, 4096, 4096)))  # fmt: skip
     assert g_w4 == pytest.approx(g_fp16)
+    # an activation x activation product (no weight bytes) is a plain FP16 GEMM
+    act = Kernel("qk", "gemm", fp16.flops, 4 * 512 * 4096, 2 * 512 * 4096, 0.0,
+                 gemm_mnk=(512, 4096, 4096), launch_class="gemm")  # fmt: skip
+    assert KernelTable([act]).components_s(AGX, MAXN, 1300.0)[1][0] == pytest.approx(c_fp16)
 
 
 def test_dram_efficiency_by_kernel_class():
