@@ -42,13 +42,20 @@ FP16_PIPE = COMPUTE_DTYPES.index("fp16")
 DRAM_CLASSES = ("stream", "default")  # matrix kernels (TENSOR_KINDS) | everything else
 
 
+def pipes(tensor: np.ndarray, dtype: np.ndarray, m: np.ndarray, eff: GpuEfficiency) -> np.ndarray:
+    """The math pipe (COMPUTE_DTYPES index) per kernel: matrix kinds on tensor cores in their
+    compute dtype; GEMVs (1 <= M <= gemv_m_max) and everything else on the FP32 CUDA cores."""
+    gemv = (m > 0) & (m <= eff.gemv_m_max)
+    return np.where(tensor & ~gemv, dtype, FP32_PIPE)
+
+
 def pipe_of(kernel: Kernel, eff: GpuEfficiency | None = None) -> str:
-    """The math pipe a kernel runs on: matrix kinds on tensor cores in their compute dtype,
-    GEMVs and everything else on the FP32 CUDA cores (the rule ``KernelTable`` prices by)."""
-    m = kernel.gemm_mnk[0] if kernel.gemm_mnk else None
-    gemv = m is not None and m <= (eff or default_efficiency()).gemv_m_max
-    tensor = kernel.kind in TENSOR_KINDS and not gemv
-    return kernel.compute_dtype if tensor else COMPUTE_DTYPES[FP32_PIPE]
+    """The math pipe of one kernel by the rule ``KernelTable`` prices by (``pipes``)."""
+    m = kernel.gemm_mnk[0] if kernel.gemm_mnk else 0
+    dtype = COMPUTE_DTYPES.index(kernel.compute_dtype)
+    pipe = pipes(np.array(kernel.kind in TENSOR_KINDS), np.array(dtype), np.array(m),
+                 eff or default_efficiency())  # fmt: skip
+    return COMPUTE_DTYPES[int(pipe)]
 
 
 @dataclass(frozen=True)
@@ -216,9 +223,8 @@ class KernelTable:
 
     def _price_static(self, profile: Profile, mode: PowerMode, eff: GpuEfficiency) -> _Priced:
         sm = mode.sm_online
-        gemv = (self.m > 0) & (self.m <= eff.gemv_m_max)
-        on_tensor = self.tensor & ~gemv
-        pipe = np.where(on_tensor, self.dtype, FP32_PIPE)  # the rule ``pipe_of`` states
+        pipe = pipes(self.tensor, self.dtype, self.m, eff)
+        on_tensor = self.tensor & (pipe != FP32_PIPE)  # tensor cores: tiles, mixed input
         peak = np.array([profile.flops_per_sm_per_clock[d] for d in COMPUTE_DTYPES])
         rate = peak[pipe] * sm * np.asarray(eff.compute_eff)[pipe]
         mixed = on_tensor & self.sub16_weights & (self.dtype == FP16_PIPE)
