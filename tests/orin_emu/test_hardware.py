@@ -204,3 +204,7 @@ def test_dram_efficiency_by_kernel_class():
     stream_eff, default_eff = default_efficiency().dram_eff
     assert memory[1] / memory[0] == pytest.approx(stream_eff / default_eff)
     assert stream_eff > default_eff
+    # a decode's weight streaming (here one 4 GB 4-bit GEMV) reaches the streaming fraction
+    k = w4_gemm(1, 8192, 1 << 20)
+    gbs = (k.bytes_read + k.bytes_written) / times([k])[0] / 1e9
+    assert gbs / MAXN.dram_bw_gbs > 0.86
