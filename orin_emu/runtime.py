@@ -6,7 +6,8 @@ TensorRT and MLC enqueue a whole prebuilt segment at once, while eager PyTorch w
 the dispatcher for every op, so a slow or busy CPU can starve the GPU. A runtime with
 ``graph_replay`` replays each segment as a captured CUDA graph: the CPU pays one
 ``cudaGraphLaunch`` per segment whatever its kernel count, the GPU pays the launch latency once
-(the graph's first kernel) and only the device-side gap ``GRAPH_NODE_GAP_US`` between the others.
+(the graph's first kernel) and only the device-side gap ``GRAPH_NODE_GAP_CYCLES`` between the
+others.
 
 All CPU costs are for one Cortex-A78AE core at ``REF_CPU_MHZ`` (the fastest clock any Orin
 profile runs its CPU at) and scale inversely with the power mode's CPU clock. No per-launch cost
@@ -41,18 +42,21 @@ FP16_ROLES = frozenset({"lm_head"})
 # How bitsandbytes-style NF4 runs where a runtime leaves it to bitsandbytes: "bnb" = fused GEMV
 # for one token, dequantize + FP16 GEMM for more; "fused" = dequantize inside every GEMM.
 NF4_KERNELS = ("bnb", "fused")
-# assumption: 1.0 us of GPU idle between dependent kernels of a replayed CUDA graph. NVIDIA's
-# "Getting Started with CUDA Graphs" (A. Gray, NVIDIA developer blog, 2019) measures ~0.5 us per
-# kernel of overhead left for back-to-back short kernels in a graph on a V100 (3.4 us vs 2.9 us
-# of kernel time), against ~1 us un-captured; doubled for the Orin iGPU's lower clock and the
-# drain of a dependent kernel's last wave. The launch of the graph itself is priced as one
-# kernel launch (the hardware model's launch latency for its first kernel).
-GRAPH_NODE_GAP_US = 1.0
+# assumption: 1.0 us at 1300 MHz (AGX Orin MAXN's GPU clock) of GPU idle between dependent
+# kernels of a replayed CUDA graph. NVIDIA's "Getting Started with CUDA Graphs" (A. Gray, NVIDIA
+# developer blog, 2019) measures ~0.5 us per kernel of overhead left for back-to-back short
+# kernels in a graph on a V100 (3.4 us vs 2.9 us of kernel time), against ~1 us un-captured;
+# doubled for the Orin iGPU's lower clock and the drain of a dependent kernel's last wave. The
+# gap is the GPU front end's work, so it is counted in GPU cycles like the launch latency and
+# grows as the clock falls. The launch of the graph itself is priced as one kernel launch (the
+# hardware model's launch latency for its first kernel).
+GRAPH_NODE_GAP_CYCLES = 1.0 * 1300
 
 
 @dataclass(frozen=True)
 class Runtime:
-    """Host-side behaviour of one inference runtime (times in microseconds at REF_CPU_MHZ)."""
+    """Host-side behaviour of one inference runtime (times in microseconds at REF_CPU_MHZ; the
+    one GPU-side number, ``gpu_gap_cycles``, in GPU cycles)."""
 
     name: str
     launch_us: float  # CPU time of one kernel launch (driver call) by this runtime
@@ -62,8 +66,12 @@ class Runtime:
     sync_us: float  # CPU cost of a device-to-host copy + stream sync of a few bytes
     fuses: bool  # fuses epilogues, norms, attention and QDQ (a prebuilt graph); else 1 op/kernel
     own_nf4_kernels: bool = False  # dequantizes 4-bit inside its own GEMMs (no bitsandbytes)
-    gpu_gap_us: float = 0.0  # GPU idle between dependent kernels beyond the HW launch latency
-    token_us: float = 0.0  # host work per decoded token (sampling, stop check, detokenise)
+    # GPU idle between dependent kernels beyond the HW launch latency: GPU-side (the front end
+    # resolving the dependency and ramping the next grid), so in GPU cycles, not microseconds
+    gpu_gap_cycles: float = 0.0
+    # host work per decoded token (sampling, stop check, detokenise, the sync), CPU-side: in
+    # microseconds at REF_CPU_MHZ like every host cost here; its GPU kernels are in the graph
+    token_us: float = 0.0
     fp16_roles: frozenset[str] = FP16_ROLES  # roles kept FP16 under any --precision
     graph_replay: bool = False  # each segment replays as one CUDA graph (see the docstring)
     # the builder's pattern fusions beyond single-consumer chains (orin_emu.lowering docstring):
@@ -82,14 +90,16 @@ class Runtime:
         per_kernel = self.launch_us + self.dispatch_us
         return self.segment_us + (per_kernel if self.graph_replay else n_kernels * per_kernel)
 
-    def launch_delta_s(self, launch_s: np.ndarray, launched: np.ndarray) -> np.ndarray:
+    def launch_delta_s(
+        self, launch_s: np.ndarray, launched: np.ndarray, clock_mhz: float
+    ) -> np.ndarray:
         """What this runtime's launch model adds to each kernel of one segment pass, given the
         hardware's launch latency per kernel: nothing on a stream; in a replayed graph the first
         launched kernel keeps it (the graph launch), every later one pays the gap instead."""
         delta = np.zeros_like(launch_s)
         if self.graph_replay:
             later = np.flatnonzero(launched)[1:]
-            delta[later] = GRAPH_NODE_GAP_US * 1e-6 - launch_s[later]
+            delta[later] = GRAPH_NODE_GAP_CYCLES / (clock_mhz * 1e6) - launch_s[later]
         return delta
 
     def splits_nf4(self, nf4_kernel: str) -> bool:
@@ -155,7 +165,7 @@ RUNTIMES.register(
         fuses=True,
         own_nf4_kernels=True,
         fp16_roles=frozenset(),
-        source="assumed: TVM packed call 2 us + launch; gpu_gap_us, token_us fitted",
+        source="assumed: TVM packed call 2 us + launch; gpu_gap_cycles, token_us fitted",
     )
 )
 

@@ -18,7 +18,7 @@ from orin_emu.lowering import lower, reprice_weights
 from orin_emu.onnx_trace import trace_onnx
 from orin_emu.pricing import ChunkPricer, PassKernels
 from orin_emu.profile import load_profile
-from orin_emu.runtime import GRAPH_NODE_GAP_US, cpu_scale, get_runtime
+from orin_emu.runtime import GRAPH_NODE_GAP_CYCLES, cpu_scale, get_runtime
 from orin_emu.segments import SegmentedModel
 from orin_emu.sim import SimConfig, run_workload
 from orin_emu.workload import WorkloadOptions, build_plan
@@ -69,7 +69,7 @@ def test_cuda_graph_pays_one_launch_then_device_gaps(agx, tmp_path):
     assert len(kernels) == n and len(graph.kernel_s) == len(stream.kernel_s) == n
     launch = KernelTable(kernels).components_s(profile, mode, mode.gpu_max_mhz)[0]
     roofline = stream.gpu_s.sum() - launch.sum()  # the stream pays every launch
-    expected = roofline + launch[0] + (n - 1) * GRAPH_NODE_GAP_US * 1e-6
+    expected = roofline + launch[0] + (n - 1) * GRAPH_NODE_GAP_CYCLES / (mode.gpu_max_mhz * 1e6)
     assert math.isclose(graph.gpu_s.sum(), expected, rel_tol=1e-9)
     assert graph.gpu_s.sum() < stream.gpu_s.sum() - (n - 1) * (launch[1] - 2e-6)
 
