@@ -31,7 +31,10 @@ manifest.json (format ``FORMAT``, "orin-emu-segments/1")::
 Roles: vision (image -> projected patch tokens), embed (token ids -> hidden), decoder (one
 transformer layer; ``layers`` lists which layer indices it stands for), exit_head (hidden of the
 last token -> action logits, ``after_layer``), final_head (final norm + action head), lm_head
-(final norm + vocabulary projection, for token decoding). Several segments may share one ONNX
+(final norm + vocabulary projection, for token decoding). A decoder with ``kv_window: W``
+attends to the last W keys only (sliding-window attention, Mistral / Gemma 2): its cache is a
+rolling buffer of W - 1 past entries, so the emulator binds its ``past`` to at most W - 1 and
+attention cost and KV cache stop growing there. Several segments may share one ONNX
 file. Segment graphs may have symbolic dims named ``seq`` (tokens in this pass) and ``past``
 (tokens already in the KV cache); the emulator binds them per pass. ``params`` is the parameter
 count of one instance of the segment (the exporter's count, for cross-checks). A segment may
@@ -84,7 +87,8 @@ ROLES = {
     "single": "graph",
 }
 _SEGMENT_KEYS = ("name", "role", "onnx", "layers", "after_layer", "precision",
-                 "shares_weights_with", "params")  # fmt: skip
+                 "shares_weights_with", "kv_window", "params")  # fmt: skip
+MAX_WINDOW = 1 << 24  # assumption: as the longest context a config may declare
 _MANIFEST_KEYS = ("format", "model", "variant", "precision", "num_layers", "exit_layers",
                   "tokens", "segments", "graphs")  # fmt: skip
 MANIFEST = "manifest.json"
@@ -103,7 +107,12 @@ class SegmentSpec:
     after_layer: int | None = None  # exit_head: the layer it reads
     precision: str | None = None  # how this segment's weights are stored, if not the model's
     shares_weights_with: str | None = None  # tied weights (lm_head = embedding), stored once
+    kv_window: int | None = None  # decoder: attends to the last kv_window keys only
     extra: dict[str, Any] = field(default_factory=dict)
+
+    def cached(self, past: int) -> int:
+        """KV entries a pass after ``past`` tokens reads: a sliding window keeps W - 1."""
+        return past if self.kv_window is None else min(past, self.kv_window - 1)
 
     @property
     def copies(self) -> int:
@@ -114,7 +123,7 @@ class SegmentSpec:
         out: dict[str, Any] = {"name": self.name, "role": self.role, "onnx": self.onnx}
         if self.role == "decoder":
             out["layers"] = list(self.layers)
-        optional = ("after_layer", "precision", "shares_weights_with")
+        optional = ("after_layer", "precision", "shares_weights_with", "kv_window")
         out |= {k: getattr(self, k) for k in optional if getattr(self, k) is not None}
         return out | self.extra | {"params": self.params}
 
@@ -299,9 +308,11 @@ def _segment(seg: Any, root: Path, layers: int, at: str) -> SegmentSpec:
     decoder_layers: tuple[int, ...] = ()
     if role == "decoder":
         decoder_layers = _int_list(seg.get("layers"), 1, layers, f"{at}.layers", nonempty=True)
-    after = None
+    after = window = None
     if role == "exit_head":
         after = _int_list([seg.get("after_layer")], 1, layers - 1, f"{at}.after_layer")[0]
+    if role == "decoder" and seg.get("kv_window") is not None:
+        window = _int_list([seg["kv_window"]], 1, MAX_WINDOW, f"{at}.kv_window")[0]
     params = seg.get("params", 0)
     if not isinstance(params, int) or isinstance(params, bool) or params < 0:
         raise EmuError(f"{at}.params: must be an integer >= 0, got {params!r}")
@@ -315,6 +326,7 @@ def _segment(seg: Any, root: Path, layers: int, at: str) -> SegmentSpec:
         after_layer=after,
         precision=seg.get("precision"),
         shares_weights_with=tied if isinstance(tied, str) else None,
+        kv_window=window,
         extra={k: v for k, v in seg.items() if k not in _SEGMENT_KEYS},
     )
 

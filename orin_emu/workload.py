@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from orin_emu.errors import EmuError
-from orin_emu.manifest import MAX_TOKENS, SimModel
+from orin_emu.manifest import MAX_TOKENS, SegmentSpec, SimModel
 from orin_emu.registry import Registry
 
 FRAME_PREPROCESS_US = 1000.0  # assumption, see module docstring
@@ -97,16 +97,18 @@ def _one(model: SimModel, role: str) -> str:
     return found[0].name
 
 
-def _decoder_for(model: SimModel, layer: int) -> str:
+def _decoder_for(model: SimModel, layer: int) -> SegmentSpec:
     for seg in model.manifest.by_role("decoder"):
         if layer in seg.layers:
-            return seg.name
+            return seg
     raise EmuError(f"no decoder segment covers layer {layer} of {model.manifest.num_layers}")
 
 
 def _layers(model: SimModel, first: int, last: int, seq: int, past: int) -> tuple[Pass, ...]:
-    """Decoder passes for layers first..last (1-based, inclusive)."""
-    return tuple(Pass(_decoder_for(model, i), seq, past, i) for i in range(first, last + 1))
+    """Decoder passes for layers first..last (1-based, inclusive); a sliding-window layer
+    reads at most its window of cached keys."""
+    segs = [_decoder_for(model, i) for i in range(first, last + 1)]
+    return tuple(Pass(s.name, seq, s.cached(past), i) for i, s in enumerate(segs, start=first))
 
 
 def _exit_head(model: SimModel, layer: int) -> str:

@@ -138,7 +138,8 @@ def write(tmp_path, **changes):
 @pytest.mark.parametrize(
     "changes, words",
     [
-        ({"sliding_window": 4096}, ["sliding_window", "unknown key"]),
+        ({"sliding_window": 4096}, ["sliding_window=4096", "llama has no sliding-window"]),
+        ({"some_new_key": 1}, ["some_new_key", "unknown key"]),
         ({"hidden_size": DROP}, ["hidden_size", "missing"]),
         ({"hidden_size": "4096"}, ["hidden_size", "wrong type"]),
         ({"num_hidden_layers": True}, ["num_hidden_layers", "wrong type"]),
@@ -154,7 +155,7 @@ def write(tmp_path, **changes):
         ({"num_key_value_heads": 5}, ["num_key_value_heads", "multiple"]),
         ({"hidden_act": "relu"}, ["hidden_act", "silu"]),
         ({"rope_scaling": {"rope_type": "yarn", "factor": 4.0}}, ["rope_type", "yarn"]),
-        ({"model_type": "mistral"}, ["model_type", "mistral"]),
+        ({"model_type": "mixtral"}, ["model_type", "mixtral"]),
     ],
 )
 def test_bad_config_is_one_clear_line(tmp_path, changes, words):

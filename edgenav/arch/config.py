@@ -15,13 +15,16 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from dataclasses import dataclass
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from functools import cache
 from pathlib import Path
 from typing import Any
 
 from edgenav.errors import EdgeNavError
 from orin_emu.manifest import MAX_LAYERS, MAX_TOKENS
+from orin_emu.registry import Registry
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 
@@ -32,10 +35,25 @@ HARMLESS_KEYS = frozenset(
         "_name_or_path", "bos_token_id", "eos_token_id", "pad_token_id", "initializer_range",
         "pretraining_tp", "use_cache", "attention_dropout", "mlp_dropout", "hidden_dropout",
         "output_attentions", "output_hidden_states", "return_dict", "is_decoder",
-        "tokenizer_class", "auto_map", "quantization_config", "name",
+        "tokenizer_class", "auto_map", "quantization_config", "name", "cache_implementation",
+        "embd_pdrop", "resid_pdrop", "attn_pdrop", "use_return_dict", "torchscript",
     }
 )  # fmt: skip
-ROPE_TYPES = ("default", "linear", "llama3")
+# Keys that change what each token computes or reads, refused by name when set: mixture of
+# experts (a router and k of n expert MLPs per token).
+REFUSED_KEYS = {
+    k: "mixture-of-experts layers are not modelled"
+    for k in ("num_local_experts", "num_experts", "num_experts_per_tok", "n_routed_experts",
+              "moe_intermediate_size", "shared_expert_intermediate_size")
+}  # fmt: skip
+ROPE_ALIASES = {"su": "longrope"}  # Phi-3's first configs called longrope "su"
+log = logging.getLogger(__name__)
+ROPE_TYPES = ("default", "linear", "llama3", "longrope")
+# hidden_act -> what the MLP computes (GELU's tanh form is gelu_new / gelu_pytorch_tanh)
+DECODER_ACTS = ("silu", "gelu", "gelu_new", "gelu_pytorch_tanh")
+NORMS = ("rms", "rms+1", "layer")  # RMSNorm, Gemma's RMSNorm x (1 + w), LayerNorm with bias
+MLPS = ("gated", "plain")  # down(act(gate) * up) (SwiGLU/GeGLU), or down(act(up)) (GPT-2/J)
+POSITIONS = ("rope", "learned")  # rotary, or a learned absolute table added to embeddings
 VIT_ACTS = ("gelu", "gelu_pytorch_tanh")
 PROJECTOR_TYPES = ("linear", "gelu-mlp", "fused-gelu-mlp")
 POOL_MODES = ("mean", "concat")
@@ -48,6 +66,7 @@ RANGES: dict[str, dict[str, tuple[float, float]]] = {
         "low_freq_factor": (1e-6, 1024.0),  # Llama 3.1: 1
         "high_freq_factor": (1e-6, 1024.0),  # Llama 3.1: 4
         "original_max_position_embeddings": (1, 1 << 24),
+        "attention_factor": (1e-6, 1024.0),
     },
     "LlamaConfig": {
         "hidden_size": (1, 65536),  # Llama 3.1 405B: 16384
@@ -60,6 +79,11 @@ RANGES: dict[str, dict[str, tuple[float, float]]] = {
         "max_position_embeddings": (1, 1 << 24),  # Llama 4 Scout: 10M tokens
         "rms_norm_eps": EPS,
         "rope_theta": (1.0, 1e9),  # Llama 3: 5e5, Qwen2.5-1M: 1e7
+        "sliding_window": (1, 1 << 24),  # Mistral 7B v0.1: 4096 keys
+        "sliding_window_period": (1, MAX_LAYERS),  # Gemma 2: every 2nd layer slides
+        "query_pre_attn_scalar": (1.0, 1e6),  # Gemma 2: 256 (= head_dim) or 144
+        "attn_logit_softcapping": (1e-3, 1e6),  # Gemma 2: 50
+        "final_logit_softcapping": (1e-3, 1e6),  # Gemma 2: 30
     },
     "ViTConfig": {
         "hidden_size": (1, 16384),  # ViT-22B: 6144
@@ -87,6 +111,9 @@ class RopeScaling:
     low_freq_factor: float = 1.0
     high_freq_factor: float = 4.0
     original_max_position_embeddings: int = 8192
+    short_factor: tuple[float, ...] = ()  # longrope (Phi-3): per-frequency stretch, short prompts
+    long_factor: tuple[float, ...] = ()  # longrope: beyond original_max_position_embeddings
+    attention_factor: float | None = None  # longrope: cos/sin gain (None: from the stretch)
 
     def __post_init__(self):
         _check_choice("rope_type", self.rope_type, ROPE_TYPES)
@@ -97,7 +124,9 @@ class RopeScaling:
 
 @dataclass(frozen=True)
 class LlamaConfig:
-    """A Llama-style decoder (RMSNorm, RoPE, SwiGLU, GQA); HF ``LlamaConfig`` field names."""
+    """A decoder-only transformer in HF ``LlamaConfig`` field names; the defaults are Llama's
+    (RMSNorm, RoPE, SwiGLU, GQA) and the other fields switch on what other families compute
+    (``FAMILIES`` maps each ``model_type``'s keys onto them)."""
 
     hidden_size: int
     intermediate_size: int
@@ -112,8 +141,25 @@ class LlamaConfig:
     rope_scaling: RopeScaling | None = None
     tie_word_embeddings: bool = False
     hidden_act: str = "silu"
-    attention_bias: bool = False
+    attention_bias: bool = False  # biases on q, k, v and o
     mlp_bias: bool = False
+    qkv_bias: bool = False  # Qwen2: biases on q, k, v only
+    fused_qkv: bool = False  # Phi-3: one qkv_proj matmul, split after
+    fused_gate_up: bool = False  # Phi-3: one gate_up_proj matmul
+    norm: str = "rms"  # NORMS; rms_norm_eps is LayerNorm's epsilon too
+    mlp: str = "gated"  # MLPS
+    position_embedding: str = "rope"  # POSITIONS
+    rotary_dim: int | None = None  # GPT-J: the first 64 of 256 head dims rotate; None = all
+    rope_interleaved: bool = False  # GPT-J: rotate (even, odd) pairs, not the two halves
+    embedding_scale: bool = False  # Gemma: embeddings x sqrt(hidden_size)
+    parallel_residual: bool = False  # GPT-J: h + attn(ln(h)) + mlp(ln(h))
+    sandwich_norms: bool = False  # Gemma 2: norms after attention and MLP as well as before
+    query_pre_attn_scalar: float | None = None  # Gemma 2: scores / sqrt(this), not head_dim
+    attn_logit_softcapping: float | None = None  # Gemma 2: scores = c tanh(scores / c)
+    final_logit_softcapping: float | None = None  # Gemma 2: logits = c tanh(logits / c)
+    sliding_window: int | None = None  # keys a query attends to (itself included); None = all
+    sliding_window_period: int = 1  # layers i (0-based) with i % period == 0 slide
+    lm_head_bias: bool = False  # GPT-J
     name: str = "custom"
 
     def __post_init__(self):
@@ -122,16 +168,34 @@ class LlamaConfig:
             object.__setattr__(self, "num_key_value_heads", self.num_attention_heads)
         if self.head_dim is None:
             object.__setattr__(self, "head_dim", self.hidden_size // self.num_attention_heads)
+        if self.sliding_window is not None and self.sliding_window >= self.max_position_embeddings:
+            object.__setattr__(self, "sliding_window", None)  # never reached: full attention
         _check_ranges(self)
-        _check_choice("hidden_act", self.hidden_act, ("silu",))
+        _check_choice("hidden_act", self.hidden_act, DECODER_ACTS)
+        _check_choice("norm", self.norm, NORMS)
+        _check_choice("mlp", self.mlp, MLPS)
+        _check_choice("position_embedding", self.position_embedding, POSITIONS)
+        if not 0 < self.rope_dim <= self.head_dim and self.position_embedding == "rope":
+            raise EdgeNavError(f"rotary_dim={self.rotary_dim} outside 1..head_dim={self.head_dim}")
         if self.num_attention_heads % self.num_key_value_heads:
             raise EdgeNavError(
                 f"num_attention_heads={self.num_attention_heads} is not a multiple of "
                 f"num_key_value_heads={self.num_key_value_heads}"
             )
-        if self.head_dim % 2:
-            raise EdgeNavError(f"head_dim={self.head_dim} must be even for rotary embeddings")
+        if self.rope_dim % 2:
+            raise EdgeNavError(f"rotary dims={self.rope_dim} must be even for rotary embeddings")
         _check_fits(self)
+
+    @property
+    def rope_dim(self) -> int:
+        """Head dims that rotate (0 with learned positions): the width of the cos/sin inputs."""
+        if self.position_embedding != "rope":
+            return 0
+        return self.head_dim if self.rotary_dim is None else self.rotary_dim
+
+    def layer_window(self, layer: int) -> int | None:
+        """Keys layer ``layer`` (0-based) attends to: the sliding window, or None (all)."""
+        return self.sliding_window if layer % self.sliding_window_period == 0 else None
 
 
 @dataclass(frozen=True)
@@ -294,12 +358,13 @@ def _check_projector(name: str, proj: ProjectorConfig, width: int, hidden: int) 
 
 
 def _check_ranges(cfg: Any, names: tuple[str, ...] | None = None) -> None:
-    """The fields ``names`` (default: all in RANGES) within their physical range."""
+    """The fields ``names`` (default: all in RANGES) within their physical range (None: an
+    optional feature that is off)."""
     ranges = RANGES[type(cfg).__name__]
     for n in names or ranges:
         lo, hi = ranges[n]
         v = getattr(cfg, n)
-        if not lo <= v <= hi:  # also refuses NaN
+        if v is not None and not lo <= v <= hi:  # also refuses NaN
             raise EdgeNavError(f"{n}={v!r} is outside {lo}..{hi}")
 
 
@@ -329,6 +394,9 @@ def _check_choice(name: str, value: str, allowed: tuple[str, ...]) -> None:
 def _typed(key: str, value: Any, annotation: str) -> Any:
     """Check a JSON value against a dataclass field annotation (bool is not an int here)."""
     kinds = {"int": int, "float": (int, float), "bool": bool, "str": str}
+    if annotation == "tuple[float, ...]" and isinstance(value, list):
+        if all(isinstance(v, int | float) and not isinstance(v, bool) for v in value):
+            return tuple(float(v) for v in value)
     for part in annotation.replace(" ", "").split("|"):
         if part == "None" and value is None:
             return value
@@ -386,12 +454,138 @@ def _rope(raw: dict, where: str) -> tuple[dict, dict]:
         return extra, raw
     scaling = {("rope_type" if k == "type" else k): v for k, v in scaling.items()}
     scaling = {k: v for k, v in scaling.items() if k != "rope_theta"}
+    if "rope_type" in scaling:
+        scaling["rope_type"] = ROPE_ALIASES.get(scaling["rope_type"], scaling["rope_type"])
     extra["rope_scaling"] = _build(RopeScaling, scaling, f"{where}: rope_scaling")
     return extra, {k: v for k, v in raw.items() if k != "rope_scaling"}
 
 
+@dataclass(frozen=True)
+class Family:
+    """One HF ``model_type`` read as a ``LlamaConfig``: its key names, the features it switches
+    on, the keys of its configs that do not change cost, and whether it slides a window."""
+
+    name: str
+    keys: dict[str, str] = field(default_factory=dict)  # HF key -> LlamaConfig field
+    features: dict[str, Any] = field(default_factory=dict)  # defaults of this family's fields
+    ignored: frozenset[str] = frozenset()  # accepted, listed with --debug
+    sliding_window: bool = False  # an enabled ``sliding_window`` is modelled (else refused)
+    prepare: Callable[[dict, str], dict] | None = None  # family-specific rewrite of raw keys
+
+    def read(self, raw: dict, where: str) -> tuple[dict, list[str]]:
+        """(LlamaConfig keys, ignored keys) of an HF config of this family."""
+        raw = self.prepare(raw, where) if self.prepare else dict(raw)
+        for key, why in REFUSED_KEYS.items():
+            if raw.get(key):
+                raise EdgeNavError(f"{where}: {key}={raw[key]!r}: {why}")
+        if raw.get("sliding_window") is not None and not self.sliding_window:
+            raise EdgeNavError(f"{where}: sliding_window={raw['sliding_window']!r}: {self.name} "
+                               "has no sliding-window attention (not modelled for it)")  # fmt: skip
+        drop = (HARMLESS_KEYS | self.ignored) - {"name", "model_type"}
+        ignored = sorted(k for k in raw if k in drop or (k == "sliding_window" and raw[k] is None))
+        kept = {self.keys.get(k, k): v for k, v in raw.items() if k not in ignored}
+        kept = {k: v for k, v in kept.items() if v is not None or k in ("rope_scaling",)}
+        return {**self.features, **kept}, ignored
+
+
+FAMILIES: Registry[Family] = Registry("model_type")
+
+
+def _no_key(raw: dict, key: str, where: str, when: Callable[[Any], bool], why: str) -> dict:
+    """``raw`` without ``key``; refused by name when ``when(value)`` (it would change cost)."""
+    if key in raw and when(raw[key]):
+        raise EdgeNavError(f"{where}: {key}={raw[key]!r}: {why}")
+    return raw
+
+
+def _qwen2(raw: dict, where: str) -> dict:
+    """Qwen2 ships window keys with ``use_sliding_window: false``: then they change nothing."""
+    _no_key(raw, "use_sliding_window", where, bool,
+            "Qwen2's windowed layers (from max_window_layers on) are not modelled")  # fmt: skip
+    _no_key(raw, "layer_types", where, lambda v: set(v) != {"full_attention"},
+            "Qwen2 with sliding-window layers is not modelled")  # fmt: skip
+    return {k: v for k, v in raw.items() if k not in ("sliding_window", "layer_types")} | {
+        "sliding_window": None
+    }
+
+
+def _phi3(raw: dict, where: str) -> dict:
+    """Phi-3 keeps rope's original context at the top level; rope_scaling reads it there."""
+    raw = dict(raw)
+    orig = raw.get("original_max_position_embeddings")
+    scaling = raw.get("rope_scaling")
+    if isinstance(scaling, dict) and orig is not None:
+        raw["rope_scaling"] = {"original_max_position_embeddings": orig, **scaling}
+    return raw
+
+
+def _gemma2(raw: dict, where: str) -> dict:
+    """transformers 5 writes the alternating layer pattern out as ``layer_types``."""
+    if "layer_types" in raw:
+        n = raw.get("num_hidden_layers", 0)
+        alternating = ["sliding_attention" if i % 2 == 0 else "full_attention" for i in range(n)]
+        _no_key(raw, "layer_types", where, lambda v: v != alternating,
+                "only Gemma 2's alternating sliding/full layers are modelled")  # fmt: skip
+    return {k: v for k, v in raw.items() if k != "layer_types"}
+
+
+def _gpt(raw: dict, where: str) -> dict:
+    """GPT-2/J: ``n_inner: null`` means 4 x n_embd; features HF's GPT2 builds are refused."""
+    for key in ("add_cross_attention", "scale_attn_by_inverse_layer_idx"):
+        _no_key(raw, key, where, bool, "not modelled (changes what attention computes)")
+    _no_key(raw, "rotary", where, lambda v: v is False, "GPT-J without rotary is not modelled")
+    if raw.get("n_inner") is None and isinstance(raw.get("n_embd"), int):
+        raw = {**raw, "n_inner": 4 * raw["n_embd"]}
+    return raw
+
+
+_GPT_KEYS = {"n_embd": "hidden_size", "n_layer": "num_hidden_layers",
+             "n_head": "num_attention_heads", "n_positions": "max_position_embeddings",
+             "n_inner": "intermediate_size", "layer_norm_epsilon": "rms_norm_eps",
+             "activation_function": "hidden_act"}  # fmt: skip
+# GPT-2/J configs carry the sequence-summary head of the classification models (not built
+# for causal LM), dropout, and flags of the attention implementation.
+_GPT_IGNORED = frozenset({"n_ctx", "summary_activation", "summary_first_dropout",
+                          "summary_proj_to_labels", "summary_type", "summary_use_proj",
+                          "task_specific_params", "scale_attn_weights", "reorder_and_upcast_attn",
+                          "add_cross_attention", "scale_attn_by_inverse_layer_idx",
+                          "gradient_checkpointing", "rotary"})  # fmt: skip
+_GEMMA = {"norm": "rms+1", "embedding_scale": True, "tie_word_embeddings": True,
+          "hidden_act": "gelu_pytorch_tanh"}  # fmt: skip
+for _family in (
+    # SmolLM2's nanotron flags: HF's Llama ignores both
+    Family("llama", ignored=frozenset({"is_llama_config", "rope_interleaved"})),
+    Family("mistral", sliding_window=True),
+    Family("qwen2", features={"qkv_bias": True}, sliding_window=True, prepare=_qwen2,
+           ignored=frozenset({"use_sliding_window", "max_window_layers"})),
+    Family("phi3", features={"fused_qkv": True, "fused_gate_up": True}, sliding_window=True,
+           prepare=_phi3, ignored=frozenset({"original_max_position_embeddings"})),
+    # HF's Gemma reads hidden_activation (GELU, tanh form) and ignores hidden_act
+    Family("gemma", keys={"hidden_activation": "hidden_act"}, features=_GEMMA,
+           ignored=frozenset({"hidden_act"})),
+    Family("gemma2", keys={"hidden_activation": "hidden_act"}, sliding_window=True,
+           features={**_GEMMA, "sandwich_norms": True, "sliding_window_period": 2},
+           ignored=frozenset({"hidden_act", "sliding_window_size"}), prepare=_gemma2),
+    Family("gpt2", keys=_GPT_KEYS, ignored=_GPT_IGNORED, prepare=_gpt,
+           features={"norm": "layer", "mlp": "plain", "position_embedding": "learned",
+                     "attention_bias": True, "mlp_bias": True, "tie_word_embeddings": True,
+                     "hidden_act": "gelu_new", "max_position_embeddings": 1024}),
+    Family("gptj", keys={**_GPT_KEYS}, ignored=_GPT_IGNORED, prepare=_gpt,
+           features={"norm": "layer", "mlp": "plain", "parallel_residual": True,
+                     "rope_interleaved": True, "mlp_bias": True, "lm_head_bias": True,
+                     "hidden_act": "gelu_new", "max_position_embeddings": 2048}),
+):  # fmt: skip
+    FAMILIES.register(_family)
+
+
 def llama_from_dict(raw: dict, where: str, name: str = "custom") -> LlamaConfig:
-    extra, rest = _rope(raw, where)
+    """A decoder config of any family in ``FAMILIES`` (``model_type``; none = llama)."""
+    family = FAMILIES.get(raw.get("model_type", "llama"))
+    fields, ignored = family.read(raw, where)
+    if ignored:
+        log.debug("%s: ignored config keys (they do not change cost): %s", where,
+                  ", ".join(ignored))  # fmt: skip
+    extra, rest = _rope(fields, where)
     return _build(LlamaConfig, {"name": name, **rest}, where, extra)
 
 
@@ -417,8 +611,11 @@ def vla_from_dict(raw: dict, where: str, name: str = "custom-vla") -> VLAConfig:
     return _build(VLAConfig, {"name": name, **raw}, where, nested)
 
 
-# model_type -> loader; a config.json without model_type is read as Llama.
-LOADERS = {"llama": llama_from_dict, "openvla": vla_from_dict, "prismatic": vla_from_dict}
+# model_type -> loader (every decoder family, and the VLAs); none given is read as Llama.
+LOADERS = dict.fromkeys(FAMILIES.names(), llama_from_dict) | {
+    "openvla": vla_from_dict,
+    "prismatic": vla_from_dict,
+}
 
 
 def list_archs() -> list[str]:
@@ -463,13 +660,21 @@ def to_dict(cfg: ArchConfig) -> dict:
 
 def llama_params(cfg: LlamaConfig) -> dict[str, int]:
     """Parameters per segment instance: embed, one decoder layer, final norm + lm_head."""
-    d, hd = cfg.hidden_size, cfg.head_dim
+    d, hd, m = cfg.hidden_size, cfg.head_dim, cfg.intermediate_size
     q, kv = cfg.num_attention_heads * hd, cfg.num_key_value_heads * hd
-    attn = d * q + 2 * d * kv + q * d + (q + 2 * kv if cfg.attention_bias else 0)
-    mlp = 3 * d * cfg.intermediate_size + (2 * cfg.intermediate_size + d if cfg.mlp_bias else 0)
+    attn = d * q + 2 * d * kv + q * d
+    attn += (q + 2 * kv if cfg.attention_bias or cfg.qkv_bias else 0) + (
+        d if cfg.attention_bias else 0
+    )
+    mats = 3 if cfg.mlp == "gated" else 2  # gate, up, down / up, down
+    mlp = mats * d * m + ((mats - 1) * m + d if cfg.mlp_bias else 0)
+    norm = 2 * d if cfg.norm == "layer" else d  # LayerNorm has a bias
+    norms = 1 if cfg.parallel_residual else 4 if cfg.sandwich_norms else 2
     embed = cfg.vocab_size * d
-    head = d + (0 if cfg.tie_word_embeddings else cfg.vocab_size * d)
-    return {"embed": embed, "decoder": attn + mlp + 2 * d, "lm_head": head}
+    embed += cfg.max_position_embeddings * d if cfg.position_embedding == "learned" else 0
+    head = norm + (0 if cfg.tie_word_embeddings else cfg.vocab_size * d)
+    head += cfg.vocab_size if cfg.lm_head_bias else 0
+    return {"embed": embed, "decoder": attn + mlp + norms * norm, "lm_head": head}
 
 
 def vit_params(cfg: ViTConfig) -> int:

@@ -14,7 +14,7 @@ import torch
 from torch import Tensor, nn
 
 from edgenav.arch.config import ProjectorConfig, VLAConfig
-from edgenav.arch.llama import KVCache, LlamaBackbone
+from edgenav.arch.llama import KVCache, LlamaBackbone, make_lm_head, softcap
 from edgenav.arch.vit import ViTEncoder
 
 
@@ -54,9 +54,7 @@ class PrismaticVLA(nn.Module):
             self.map_vision = ViTEncoder(cfg.map_vision)
             self.map_projector = Projector(cfg.map_projector)
         self.backbone = LlamaBackbone(cfg.text)
-        self.lm_head = nn.Linear(cfg.text.hidden_size, cfg.text.vocab_size, bias=False)
-        if cfg.text.tie_word_embeddings:
-            self.lm_head.weight = self.backbone.embed_tokens.weight
+        self.lm_head = make_lm_head(cfg.text, self.backbone)
 
     def vision_tokens(self, pixels: Tensor, egomap: Tensor | None = None) -> Tensor:
         """pixels [B, C, H, W] (+ map [B, C', H', W']) -> tokens [B, vision_tokens, hidden]."""
@@ -68,11 +66,12 @@ class PrismaticVLA(nn.Module):
     def embed(self, pixels: Tensor, input_ids: Tensor, egomap: Tensor | None = None) -> Tensor:
         """The backbone's input sequence [vision tokens; map tokens; prompt tokens]."""
         vision = self.vision_tokens(pixels, egomap)
-        return torch.cat([vision, self.backbone.embed_tokens(input_ids)], 1)
+        return torch.cat([vision, self.backbone.embed(input_ids)], 1)
 
     def forward(
         self, pixels: Tensor, input_ids: Tensor, cache: KVCache | None = None
     ) -> tuple[Tensor, KVCache]:
         """Full depth: next-token logits of the last position [B, vocab] and the cache."""
         hidden, cache = self.backbone(inputs_embeds=self.embed(pixels, input_ids), cache=cache)
-        return self.lm_head(hidden[:, -1]), cache
+        logits = self.lm_head(hidden[:, -1])
+        return softcap(logits, self.config.text.final_logit_softcapping), cache

@@ -48,7 +48,7 @@ from torch import Tensor, nn
 from tqdm import tqdm
 
 from edgenav.arch.config import ArchConfig, LlamaConfig, VLAConfig, load_arch
-from edgenav.arch.llama import LlamaBackbone, LlamaForCausalLM
+from edgenav.arch.llama import LlamaBackbone, LlamaForCausalLM, softcap
 from edgenav.arch.vla import PrismaticVLA
 from edgenav.errors import EdgeNavError
 from edgenav.export.options import (
@@ -145,14 +145,40 @@ class VisionSegment(nn.Module):
 
 
 class LMHeadSegment(nn.Module):
-    """Final norm + vocabulary projection of the last position: hidden [B, T, d] -> [B, V]."""
+    """Final norm + vocabulary projection of the last position: hidden [B, T, d] -> [B, V]
+    (soft-capped when the config caps logits)."""
 
-    def __init__(self, norm: nn.Module, lm_head: nn.Linear):
+    def __init__(self, norm: nn.Module, lm_head: nn.Linear, cap: float | None = None):
         super().__init__()
-        self.norm, self.lm_head = norm, lm_head
+        self.norm, self.lm_head, self.cap = norm, lm_head, cap
 
     def forward(self, hidden: Tensor) -> Tensor:
-        return self.lm_head(self.norm(hidden[:, -1]))
+        return softcap(self.lm_head(self.norm(hidden[:, -1])), self.cap)
+
+
+class EmbedSegment(nn.Module):
+    """Token ids -> the backbone's input hidden (scaled, plus learned positions if any)."""
+
+    def __init__(self, backbone: LlamaBackbone):
+        super().__init__()
+        self.config, self.embed_tokens = backbone.config, backbone.embed_tokens
+        self.rotary_emb = backbone.rotary_emb
+        if backbone.rotary_emb is None:
+            self.embed_positions = backbone.embed_positions
+
+    def forward(self, input_ids: Tensor) -> Tensor:
+        return LlamaBackbone.embed(self, input_ids)  # reads only these modules
+
+
+class NoRopeLayer(nn.Module):
+    """A decoder layer of a model without rotary (learned positions): no cos/sin inputs."""
+
+    def __init__(self, layer: nn.Module):
+        super().__init__()
+        self.layer = layer
+
+    def forward(self, hidden: Tensor, past_key: Tensor, past_value: Tensor):
+        return self.layer(hidden, None, None, past_key, past_value)
 
 
 def vision_segments(ctx: ExportContext) -> list[Segment]:
@@ -165,33 +191,62 @@ def vision_segments(ctx: ExportContext) -> list[Segment]:
     return [Segment("vision", "vision", VisionSegment(ctx.model), inputs, ("vision_tokens",))]
 
 
-def backbone_segments(ctx: ExportContext, lm_head: bool = True) -> list[Segment]:
-    """embed, decoder layer(s) and (``lm_head``) the vocabulary head of the Llama backbone."""
+def _layer_groups(cfg: LlamaConfig, weightless: bool) -> list[tuple[int | None, list[int]]]:
+    """(sliding window, 1-based layers) per decoder graph: weightless, one template per window
+    (Gemma 2 alternates two); weighted, one graph per layer (each has its own weights)."""
+    layers = range(1, cfg.num_hidden_layers + 1)
+    if not weightless:
+        return [(cfg.layer_window(i - 1), [i]) for i in layers]
+    windows = dict.fromkeys(cfg.layer_window(i - 1) for i in layers)
+    return [(w, [i for i in layers if cfg.layer_window(i - 1) == w]) for w in windows]
+
+
+def _decoder_segments(ctx: ExportContext) -> list[Segment]:
     cfg, bb, seq = ctx.text, ctx.backbone, ctx.seq
-    ids = ctx.tensor(1, seq, dtype=torch.int64)
     hidden = ctx.tensor(1, seq, cfg.hidden_size)
     # Distinct tensors per input: torch.export merges inputs that are the same object.
     key, value = (ctx.tensor(1, cfg.num_key_value_heads, EXAMPLE_PAST, cfg.head_dim) for _ in "kv")
-    cos, sin = (ctx.tensor(1, seq, cfg.head_dim) for _ in range(2))
-    dec_inputs = {"hidden": hidden, "cos": cos, "sin": sin, "past_key": key, "past_value": value}
-    dec_dynamic = {"hidden": {1: "seq"}, "cos": {1: "seq"}, "sin": {1: "seq"},
-                   "past_key": {2: "past"}, "past_value": {2: "past"}}  # fmt: skip
-    dec_outputs = ("hidden_out", "present_key", "present_value")
-    n = cfg.num_hidden_layers
-    # Weightless: one template for every layer; weighted: each layer has its own weights.
-    groups = [list(range(1, n + 1))] if ctx.weightless else [[i] for i in range(1, n + 1)]
-    decoders = [
-        Segment("decoder" if ctx.weightless else f"decoder_{g[0]}", "decoder",
-                bb.layers[g[0] - 1], dec_inputs, dec_outputs, dec_dynamic, {"layers": g})
-        for g in groups
-    ]  # fmt: skip
-    embed = Segment("embed", "embed", bb.embed_tokens, {"input_ids": ids}, ("hidden",),
+    inputs = {"hidden": hidden}
+    dynamic = {"hidden": {1: "seq"}, "past_key": {2: "past"}, "past_value": {2: "past"}}
+    if cfg.rope_dim:  # cos/sin [1, seq, rope_dim]; learned positions are added in embed
+        inputs |= {n: ctx.tensor(1, seq, cfg.rope_dim) for n in ("cos", "sin")}
+        dynamic |= {"cos": {1: "seq"}, "sin": {1: "seq"}}
+    inputs |= {"past_key": key, "past_value": value}
+    outputs = ("hidden_out", "present_key", "present_value")
+    groups = _layer_groups(cfg, ctx.weightless)
+    segments = []
+    dynamic = {k: v for k, v in dynamic.items() if k in inputs}
+    for n, (window, layers) in enumerate(groups):
+        layer = bb.layers[layers[0] - 1]
+        module = layer if cfg.rope_dim else NoRopeLayer(layer)
+        fields = {"layers": layers} | ({"kv_window": window} if window else {})
+        segments.append(Segment(_decoder_name(ctx.weightless, n, window, layers), "decoder",
+                                module, dict(inputs), outputs, dynamic, fields))  # fmt: skip
+    return segments
+
+
+def _decoder_name(weightless: bool, n: int, window: int | None, layers: list[int]) -> str:
+    """decoder_<layer> (weighted), else decoder, then decoder_full / decoder_window<W>."""
+    if not weightless:
+        return f"decoder_{layers[0]}"
+    if n == 0:
+        return "decoder"
+    return f"decoder_window{window}" if window else "decoder_full"
+
+
+def backbone_segments(ctx: ExportContext, lm_head: bool = True) -> list[Segment]:
+    """embed, decoder layer(s) and (``lm_head``) the vocabulary head of the backbone."""
+    cfg, bb, seq = ctx.text, ctx.backbone, ctx.seq
+    ids = ctx.tensor(1, seq, dtype=torch.int64)
+    embed = Segment("embed", "embed", EmbedSegment(bb), {"input_ids": ids}, ("hidden",),
                     {"input_ids": {1: "seq"}})  # fmt: skip
+    decoders = _decoder_segments(ctx)
     if not lm_head:
         return [embed, *decoders]
     tied = {"shares_weights_with": "embed"} if cfg.tie_word_embeddings else {}
-    head = Segment("lm_head", "lm_head", LMHeadSegment(bb.norm, ctx.model.lm_head),
-                   {"hidden": hidden}, ("logits",), {"hidden": {1: "seq"}}, tied)  # fmt: skip
+    module = LMHeadSegment(bb.norm, ctx.model.lm_head, cfg.final_logit_softcapping)
+    head = Segment("lm_head", "lm_head", module, {"hidden": ctx.tensor(1, seq, cfg.hidden_size)},
+                   ("logits",), {"hidden": {1: "seq"}}, tied)  # fmt: skip
     return [embed, *decoders, head]
 
 
@@ -428,8 +483,8 @@ def _specs(segments: list[Segment]) -> tuple[SegmentSpec, ...]:
             raise EdgeNavError(f"segment {seg.name!r}: no segment with a module exports {seg.file}")
         params = seg.params if seg.params is not None else _param_count(owners[seg.file].module)
         fields = dict(seg.fields)
-        known = {k: fields.pop(k) for k in ("after_layer", "precision", "shares_weights_with")
-                 if k in fields}  # fmt: skip
+        known = {k: fields.pop(k) for k in ("after_layer", "precision", "shares_weights_with",
+                                            "kv_window") if k in fields}  # fmt: skip
         layers = tuple(fields.pop("layers", ()))
         specs.append(SegmentSpec(seg.name, seg.role, seg.file, params, layers, **known,
                                  extra=fields))  # fmt: skip
