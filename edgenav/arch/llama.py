@@ -231,11 +231,20 @@ class LlamaAttention(nn.Module):
         b, t, _ = x.shape
         return x.view(b, t, n, self.head_dim).transpose(1, 2)
 
-    def _qkv(self, hidden: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def _projections(self, hidden: Tensor) -> tuple:
+        """The q, k, v projections as callables (slices of one matmul when fused), so that
+        each is computed where the unfused graph computes it."""
         if not hasattr(self, "qkv_proj"):
-            return self.q_proj(hidden), self.k_proj(hidden), self.v_proj(hidden)
+            return self.q_proj, self.k_proj, self.v_proj
         qkv, (q, kv, _) = self.qkv_proj(hidden), self.widths  # slices: split() is a sequence op
-        return qkv[..., :q], qkv[..., q : q + kv], qkv[..., q + kv :]
+        return (
+            (lambda _: qkv[..., :q]),
+            (lambda _: qkv[..., q : q + kv]),
+            (lambda _: qkv[..., q + kv :]),
+        )
+
+    def _rotary(self, x: Tensor, cos: Tensor | None, sin: Tensor | None) -> Tensor:
+        return x if cos is None else apply_rotary(x, cos, sin, self.interleaved)
 
     def forward(
         self,
@@ -248,14 +257,10 @@ class LlamaAttention(nn.Module):
         """Returns (output, key, value); key/value [B, n_kv, past + T, hd] are the new cache.
         ``cos``/``sin`` None: no rotary (learned positions)."""
         b, t, _ = hidden.shape
-        q, k, v = self._qkv(hidden)
-        q, k, v = (
-            self._heads(q, self.num_heads),
-            self._heads(k, self.num_kv),
-            self._heads(v, self.num_kv),
-        )
-        if cos is not None:
-            q, k = (apply_rotary(x, cos, sin, self.interleaved) for x in (q, k))
+        proj_q, proj_k, proj_v = self._projections(hidden)
+        q = self._rotary(self._heads(proj_q(hidden), self.num_heads), cos, sin)
+        k = self._rotary(self._heads(proj_k(hidden), self.num_kv), cos, sin)
+        v = self._heads(proj_v(hidden), self.num_kv)
         if past_key is not None:
             k, v = torch.cat([past_key, k], dim=2), torch.cat([past_value, v], dim=2)
         groups = self.num_heads // self.num_kv
@@ -292,11 +297,9 @@ class LlamaMLP(nn.Module):
         if not self.gated:
             return self.down_proj(self.act(self.up_proj(x)))
         if hasattr(self, "gate_up_proj"):
-            both = self.gate_up_proj(x)
-            gate, up = both[..., : self.width], both[..., self.width :]
-        else:
-            gate, up = self.gate_proj(x), self.up_proj(x)
-        return self.down_proj(self.act(gate) * up)
+            both, m = self.gate_up_proj(x), self.width
+            return self.down_proj(self.act(both[..., :m]) * both[..., m:])
+        return self.down_proj(self.act(self.gate_proj(x)) * self.up_proj(x))
 
 
 class LlamaDecoderLayer(nn.Module):
