@@ -253,3 +253,13 @@ def test_gemma2_alternates_window_and_full_layers(tmp_path):
     decoders = {s["name"]: (s["layers"], s.get("kv_window")) for s in manifest["segments"]
                 if s["role"] == "decoder"}  # fmt: skip
     assert decoders == {"decoder": ([1], WINDOW), "decoder_full": ([2], None)}
+
+
+def test_readme_lists_every_built_in_arch_and_family():
+    from pathlib import Path
+
+    from edgenav.arch.config import list_archs
+
+    readme = (Path(__file__).parent.parent / "README.md").read_text()
+    names = [*list_archs(), *FAMILIES.names()]
+    assert [n for n in names if f"`{n}`" not in readme] == []
