@@ -248,11 +248,12 @@ def test_sliding_window_caps_kv_cache_and_decode_cost(tmp_path, capsys):
 
 def test_gemma2_alternates_window_and_full_layers(tmp_path):
     from edgenav.model.arch_export import export_arch
+    from orin_emu.manifest import Manifest
 
-    manifest = json.loads(export_arch(str(write(tmp_path, tiny("gemma2")))).read_text())
-    decoders = {s["name"]: (s["layers"], s.get("kv_window")) for s in manifest["segments"]
-                if s["role"] == "decoder"}  # fmt: skip
-    assert decoders == {"decoder": ([1], WINDOW), "decoder_full": ([2], None)}
+    path = export_arch(str(write(tmp_path, tiny("gemma2"))))
+    manifest, _ = Manifest.read(path)  # orin_emu reads the window back
+    decoders = {s.name: (s.layers, s.kv_window) for s in manifest.by_role("decoder")}
+    assert decoders == {"decoder": ((1,), WINDOW), "decoder_full": ((2,), None)}
 
 
 def test_readme_lists_every_built_in_arch_and_family():

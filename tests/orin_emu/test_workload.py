@@ -88,3 +88,16 @@ def test_decode_plan_grows_the_cache(model):
     assert [c.decode_tokens for c in plan.chunks] == [0, 1, 1, 1, 1]
     assert [c.passes[1].past for c in plan.chunks[1:]] == [10, 11, 12, 13]
     assert plan.chunks[0].prefill_tokens == 10
+
+
+def test_sliding_window_decoder_reads_at_most_its_window(model):
+    """A decoder with kv_window W is priced on W - 1 cached keys however long the context."""
+    from dataclasses import replace
+
+    segs = tuple(replace(s, kv_window=4) if s.role == "decoder" else s
+                 for s in model.manifest.segments)  # fmt: skip
+    model.manifest = replace(model.manifest, segments=segs)
+    opts = WorkloadOptions(steps=1, prompt_tokens=10, new_tokens=3)
+    passes = [p for c in build_plan("llm-decode", model, opts).chunks for p in c.passes]
+    assert {p.past for p in passes if p.layer} == {0, 3}  # prefill, then capped at W - 1
+    assert max(p.past for p in passes if not p.layer) == 11  # embed/head: the real position
