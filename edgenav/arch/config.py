@@ -1,9 +1,13 @@
 """Architecture configs: frozen dataclasses read from HF-style config.json files.
 
 Built-in architectures are the JSON files in ``edgenav/configs`` (name = file stem). A user's
-``config.json`` (e.g. one saved by transformers for ``LlamaForCausalLM``) loads the same way.
-Keys we do not model are refused unless they are known not to change the computation (token ids,
-dtype, init ranges, ...), so a config that silently means something else never loads.
+``config.json`` (one saved by transformers for any ``model_type`` in ``FAMILIES``: llama,
+mistral, qwen2, phi3, gemma, gemma2, gpt2, gptj) loads the same way: its family maps its key
+names onto ``LlamaConfig`` and switches on the features it computes. Keys that do not change
+cost (token ids, dtype, dropout, a disabled window ...) are accepted and logged at DEBUG level
+("ignored config keys", shown by ``edgenav --debug``); keys that would change it and are not
+modelled (mixture of experts, a window on a family without one, an unknown rope type) and keys
+nobody knows are refused by name, so a config that silently means something else never loads.
 
 Every numeric field is range-checked when the config is built (``RANGES``: the largest published
 models' values with headroom), and a model whose weights could not fit the largest Orin module
