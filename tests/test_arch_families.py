@@ -203,7 +203,7 @@ def _ops(folder) -> dict[str, set[str]]:
             for s in manifest["segments"]}  # fmt: skip
 
 
-@pytest.mark.parametrize("name", ["mistral", "qwen2", "phi3-4k", "gemma2", "gpt2", "gptj"])
+@pytest.mark.parametrize("name", ["mistral", "qwen2", "phi3-4k", "gemma", "gemma2", "gpt2", "gptj"])
 def test_family_exports_its_ops_and_emulates(tmp_path, capsys, name):
     path = write(tmp_path, tiny(name))
     argv = ["--debug", "emulate", "--arch", str(path), "--profile", "jetson-orin-nx-16gb",
