@@ -264,3 +264,17 @@ def test_readme_lists_every_built_in_arch_and_family():
     readme = (Path(__file__).parent.parent / "README.md").read_text()
     names = [*list_archs(), *FAMILIES.names()]
     assert [n for n in names if f"`{n}`" not in readme] == []
+
+
+@pytest.mark.parametrize(
+    "scaling, words",
+    [
+        ({"type": "longrope", "short_factor": [1.0] * 3, "long_factor": [1.0] * 48},
+         ["short_factor", "48"]),
+        ({"type": "longrope"}, ["short_factor and long_factor"]),
+    ],
+)  # fmt: skip
+def test_longrope_factors_are_checked_at_load(tmp_path, scaling, words):
+    with pytest.raises(EdgeNavError) as err:
+        load_arch(write(tmp_path, {**hf.PHI_3_MINI_128K, "rope_scaling": scaling}))
+    assert all(w in str(err.value) for w in words), str(err.value)

@@ -124,6 +124,8 @@ class RopeScaling:
         _check_ranges(self)
         if self.rope_type == "llama3" and self.high_freq_factor <= self.low_freq_factor:
             raise EdgeNavError("rope_scaling.high_freq_factor must exceed low_freq_factor")
+        if (self.rope_type == "longrope") != bool(self.short_factor and self.long_factor):
+            raise EdgeNavError("rope_scaling: short_factor and long_factor go with longrope")
 
 
 @dataclass(frozen=True)
@@ -188,6 +190,13 @@ class LlamaConfig:
             )
         if self.rope_dim % 2:
             raise EdgeNavError(f"rotary dims={self.rope_dim} must be even for rotary embeddings")
+        s = self.rope_scaling
+        if s is not None:
+            bad = [n for n in ("short_factor", "long_factor")
+                   if getattr(s, n) and len(getattr(s, n)) != self.rope_dim // 2]  # fmt: skip
+            if bad:
+                raise EdgeNavError(f"rope_scaling.{bad[0]} needs one factor per rotary "
+                                   f"frequency ({self.rope_dim // 2})")  # fmt: skip
         _check_fits(self)
 
     @property
@@ -712,6 +721,7 @@ def total_params(cfg: ArchConfig) -> int:
 
 __all__ = [
     "ArchConfig", "LlamaConfig", "ViTConfig", "ProjectorConfig", "VLAConfig", "RopeScaling",
+    "FAMILIES", "Family",
     "load_arch", "list_archs", "to_dict", "llama_params", "vit_params", "projector_params",
     "segment_params", "total_params",
 ]  # fmt: skip

@@ -21,7 +21,6 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from edgenav.arch.config import LlamaConfig, RopeScaling
-from edgenav.errors import EdgeNavError
 
 
 class RMSNorm(nn.Module):
@@ -94,9 +93,6 @@ def _scale_longrope(inv_freq: Tensor, s: RopeScaling, long: bool = False) -> Ten
     """Phi-3: each frequency stretched by its own factor (the long ones past the original
     context)."""
     factors = s.long_factor if long else s.short_factor
-    if len(factors) != len(inv_freq):
-        raise EdgeNavError(f"rope_scaling: {len(factors)} longrope factors for "
-                           f"{len(inv_freq)} rotary frequencies")  # fmt: skip
     return inv_freq / torch.tensor(factors, dtype=torch.float32)
 
 
@@ -118,7 +114,7 @@ def rope_inv_freq(cfg: LlamaConfig, long: bool = False) -> Tensor:
 def rope_gain(cfg: LlamaConfig) -> float:
     """longrope's cos/sin gain: sqrt(1 + ln(stretch) / ln(original context)), 1 otherwise."""
     s = cfg.rope_scaling
-    if s is None or s.rope_type != "longrope":
+    if s is None or not s.long_factor:
         return 1.0
     if s.attention_factor is not None:
         return s.attention_factor
@@ -135,8 +131,7 @@ class RotaryEmbedding(nn.Module):
         super().__init__()
         self.interleaved, self.gain = cfg.rope_interleaved, rope_gain(cfg)
         s = cfg.rope_scaling
-        self.long_from = s.original_max_position_embeddings if self.gain != 1.0 or (
-            s is not None and s.rope_type == "longrope") else None  # fmt: skip
+        self.long_from = s.original_max_position_embeddings if s and s.long_factor else None
         self.register_buffer("inv_freq", rope_inv_freq(cfg), persistent=False)
         if self.long_from is not None:
             self.register_buffer("long_inv_freq", rope_inv_freq(cfg, True), persistent=False)
