@@ -243,7 +243,9 @@ def test_sliding_window_caps_kv_cache_and_decode_cost(tmp_path, capsys):
     per_token = 2 * 2 * TINY["num_key_value_heads"] * 16 * 2  # layers x (k, v) x heads x hd x FP16
     assert kv_w * 1e9 == pytest.approx(WINDOW * per_token)  # a rolling buffer of W entries
     assert kv_f > 10 * kv_w  # the full cache holds the ~60 tokens of the context
-    assert windowed["decode_tokens_per_s"] > full["decode_tokens_per_s"]
+    # a tiny model's decode is host-bound (its rate is the same), but its attention reads and
+    # computes over W keys instead of the whole context: less GPU energy per step
+    assert windowed["energy_mj_per_step"] < full["energy_mj_per_step"]
 
 
 def test_gemma2_alternates_window_and_full_layers(tmp_path):
