@@ -18,7 +18,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from orin_emu.formats import WeightFormat
+from orin_emu.formats import WeightFormat, get_format
 from orin_emu.ir import Kernel
 from orin_emu.manifest import SimModel
 from orin_emu.pricing import PassKernels
@@ -132,13 +132,22 @@ def _weights_by_instance(
     model: SimModel, plan: StepPlan, precision: WeightFormat | None, runtime: Runtime
 ) -> dict[str, int]:
     """Stored weight bytes of every segment instance the plan runs (decoder once per layer), in
-    the format ``runtime`` stores them (MLC quantizes lm_head too)."""
+    the format ``runtime`` stores them.
+
+    Tied weights (``shares_weights_with``: lm_head = the embedding table) are stored once while
+    both segments read the table in its stored form. The table is a gather's, and gathers keep
+    FP16 under every format (``lowering.reprice_weights`` quantizes GEMM/conv weights only), so
+    where the runtime quantizes the head (MLC's q4f16 covers lm_head, ``Runtime.fp16_roles``),
+    the head's GEMM reads a quantized copy of its own every token: that copy is counted beside
+    the FP16 table. TensorRT and torch-eager keep lm_head FP16: one copy.
+    """
     per_segment = model.weight_bytes(precision, runtime=runtime)
+    as_table = model.weight_bytes(get_format("fp16"), runtime=runtime)
     used = {p.segment for chunk in plan.chunks for p in chunk.passes}
     out = {}
     for seg in model.manifest.segments:
-        if seg.shares_weights_with in used:
-            continue  # tied weights (e.g. lm_head = embedding) are stored once
+        if seg.shares_weights_with in used and per_segment[seg.name] == as_table[seg.name]:
+            continue  # reads the owner's table as stored: no copy of its own
         if seg.name in used:
             out[seg.name] = int(per_segment.get(seg.name, 0)) * seg.copies
     return out

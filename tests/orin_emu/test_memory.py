@@ -78,3 +78,34 @@ def test_kv_cache_grows_with_generated_tokens(fake_model):
         sizes.append(mem.kv_cache_bytes)
     per_token = 8 * 2 * 8 * 64 * 2  # layers x (K, V) x heads x head_dim x fp16
     assert sizes[1] - sizes[0] == 36 * per_token
+
+
+def _tied(model):
+    """``model`` with lm_head tied to the embedding table (tie_word_embeddings)."""
+    segs = tuple(
+        replace(s, shares_weights_with="embed") if s.role == "lm_head" else s
+        for s in model.manifest.segments
+    )
+    model.manifest = replace(model.manifest, segments=segs)
+    return model
+
+
+@pytest.mark.parametrize(
+    ("runtime", "precision", "own_copy"),
+    [("mlc", "w4a16", True), ("tensorrt", "w4a16", False), ("mlc", "fp16", False)],
+)
+def test_tied_head_quantized_copy_is_counted(fake_model, runtime, precision, own_copy):
+    """MLC quantizes lm_head, so a tied head's GEMM reads a 4-bit copy of the FP16 gather table
+    every token: it must be in the weights (it was in no memory figure); a head kept FP16
+    (TensorRT, or FP16 weights) reads the table itself."""
+    profile = load_profile("jetson-agx-orin-64gb")
+    model = _tied(fake_model())
+    plan = build_plan("llm-decode", model, WorkloadOptions(steps=1, prompt_tokens=8, new_tokens=4))
+    fmt = get_format(precision)
+    mem = plan_memory(model, plan, get_runtime(runtime), fmt, "bnb", profile)
+    head = 32000 * 512 * model.WEIGHT_BYTES[precision]
+    if own_copy:
+        assert mem.weights_by_segment["lm_head"] == pytest.approx(head, abs=16)
+    else:
+        assert "lm_head" not in mem.weights_by_segment
+    assert mem.weights_bytes == sum(mem.weights_by_segment.values())
