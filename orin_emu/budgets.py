@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from orin_emu.errors import EmuError
+from orin_emu.memory import no_fit_text
 
 LATENCY_BUDGETS = ("mean", "p50", "p95", "p99", "max")
 OTHER_BUDGETS = ("peak_memory_gb", "energy_mj_per_step")
@@ -183,18 +184,19 @@ def context(summary: dict) -> str:
     )
 
 
-def measured(summary: dict, key: str) -> float:
-    return summary["latency_ms"][key[:-3]] if key.endswith("_ms") else summary[key]
+def measured(summary: dict, key: str) -> float | None:
+    """A budget's figure in a run's summary (None: not emulated, it does not fit)."""
+    if key.endswith("_ms"):
+        return summary.get("latency_ms", {}).get(key[:-3])
+    return summary.get(key)
 
 
 def failure(summary: dict, limits: dict[str, float]) -> str | None:
-    """One line when the run breaks a budget or does not fit in the module's memory."""
+    """One line when the run does not fit in the module's memory (whatever the budgets) or
+    breaks a budget."""
     mem = summary["memory"]
     if not mem["fits"]:
-        return (
-            f"does not fit: peak memory {mem['peak_memory_gb']:.2f} GB > "
-            f"{mem['available_gb']:.2f} GB available ({context(summary)})"
-        )
+        return f"{no_fit_text(mem['peak_memory_gb'], mem['available_gb'])} ({context(summary)})"
     over = [
         f"{k}: emulated {measured(summary, k):.3f} > budget {v:g}"
         for k, v in limits.items()

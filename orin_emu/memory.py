@@ -51,6 +51,9 @@ class MemoryReport:
     def fits(self) -> bool:
         return self.total_bytes <= self.available_bytes
 
+    def no_fit_text(self) -> str:
+        return no_fit_text(self.total_bytes / GB, self.available_bytes / GB)
+
     def to_dict(self) -> dict:
         return {
             "peak_memory_gb": self.total_bytes / GB,
@@ -62,6 +65,11 @@ class MemoryReport:
             "fits": self.fits,
             "weights_by_segment_gb": {k: v / GB for k, v in self.weights_by_segment.items()},
         }
+
+
+def no_fit_text(needs_gb: float, usable_gb: float) -> str:
+    """The one line of a configuration a real module could not load."""
+    return f"does not fit: needs {needs_gb:.2f} GB, module has {usable_gb:.2f} GB usable"
 
 
 def kv_outputs(kernels: Sequence[Kernel]) -> list:

@@ -100,9 +100,14 @@ class RunResult:
         }
 
     def warnings(self) -> list[str]:
-        """What makes the figures less than they seem: power over budget, an unsettled
-        thermal state."""
+        """What makes the figures less than they seem: a configuration emulated although it
+        does not fit (``ignore_memory``), power over budget, an unsettled thermal state."""
         out = []
+        if not self.memory.fits:
+            out.append(
+                f"{self.memory.no_fit_text()}: a real module would fail to load it "
+                "(emulated anyway, --ignore-memory)"
+            )
         pw = self.power()
         mode = self.inputs.get("power_mode", "this")
         if not pw["within_budget"]:
@@ -135,6 +140,7 @@ class RunResult:
         total_s = m.latency.sum()
         layers = int(np.dot(self.route_counts, self.route_layers))
         out = {
+            "fits": self.memory.fits,
             "latency_ms": m.latency.summary(scale=1e3),
             "peak_memory_gb": self.memory.total_bytes / 1e9,
             "achieved_tflops": float(m.flops.sum() / total_s / 1e12) if total_s > 0 else 0.0,
@@ -227,3 +233,28 @@ class RunResult:
         rows += [("WARNING", w) for w in s["warnings"]]
         width = max(len(k) for k, _ in rows)
         return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
+
+
+@dataclass
+class NoFit:
+    """A configuration whose peak memory exceeds the module's usable DRAM: a real module fails
+    to load it, so nothing was emulated and there are no latency, power or energy figures."""
+
+    workload: str
+    memory: MemoryReport
+    inputs: dict = field(default_factory=dict)
+    breakdown: None = None  # nothing ran
+
+    def summary(self, samples: bool = False) -> dict:
+        """The contract's JSON object of a configuration that does not fit: ``fits`` false,
+        the memory decomposition, no latency fields (``samples``: there are none)."""
+        return {
+            "fits": False,
+            "does_not_fit": self.memory.no_fit_text(),
+            "peak_memory_gb": self.memory.total_bytes / 1e9,
+            "memory": self.memory.to_dict(),
+            "inputs": dict(self.inputs),
+        }
+
+    def table(self) -> str:
+        return self.memory.no_fit_text()

@@ -45,7 +45,7 @@ from orin_emu.memory import plan_memory
 from orin_emu.power import Activity, ThermalModel, check_thermal_options, module_power_w
 from orin_emu.pricing import ChunkPricer, PassKernels
 from orin_emu.profile import PowerMode, Profile
-from orin_emu.report import RunResult
+from orin_emu.report import NoFit, RunResult
 from orin_emu.runtime import NF4_KERNELS, Runtime, get_runtime
 from orin_emu.stats import StepMetrics, Timeline
 from orin_emu.workload import StepPlan, WorkloadOptions, build_plan, check_seed
@@ -84,6 +84,7 @@ class SimConfig:
     seed: int = 0
     jitter: float = JITTER_SIGMA
     burst_ms: float = BURST_MS
+    ignore_memory: bool = False  # emulate a configuration that does not fit in memory anyway
 
     def __post_init__(self) -> None:
         if isinstance(self.runtime, str):
@@ -450,12 +451,18 @@ def emulate(
     inputs: dict | None = None,
     samples: bool = False,
     breakdown: bool = False,
-) -> RunResult:
+) -> RunResult | NoFit:
     """Run ``plan`` on ``model`` under ``cfg`` and collect the report (and a trace of the first
     ``trace_steps`` steps); ``samples`` keeps every step's latency (8 bytes a step) for
-    ``summary(samples=True)``; ``breakdown`` adds the kernels of one full-depth step."""
+    ``summary(samples=True)``; ``breakdown`` adds the kernels of one full-depth step.
+
+    A configuration whose peak memory exceeds the module's usable DRAM is not run (a real
+    module fails to load it): the result is a ``NoFit``, unless ``cfg.ignore_memory``."""
     if trace_out and not 1 <= trace_steps <= plan.steps:
         raise EmuError(f"--trace-steps {trace_steps}: must be in [1, --steps {plan.steps}]")
+    memory = plan_memory(model, plan, cfg.runtime, cfg.precision, cfg.nf4_kernel, cfg.profile)
+    if not (memory.fits or cfg.ignore_memory):
+        return NoFit(workload=plan.workload, memory=memory, inputs=dict(inputs or {}))
     sim = Simulator(model, plan, cfg, samples)
     rec = sim.run(detailed_steps=trace_steps if trace_out else 0)
     chunks = plan.chunks
@@ -466,7 +473,7 @@ def emulate(
         route_counts=np.bincount(plan.step_routes, minlength=len(plan.routes)),
         route_layers=plan.route_layers,
         exit_layers=plan.exit_layers,
-        memory=plan_memory(model, plan, cfg.runtime, cfg.precision, cfg.nf4_kernel, cfg.profile),
+        memory=memory,
         timeline=rec.timeline,
         prefill_tokens=sum(chunks[i].prefill_tokens for i in route0),
         decode_tokens=sum(chunks[i].decode_tokens for i in route0),
@@ -499,7 +506,7 @@ def run_workload(
     *,
     inputs: dict | None = None,
     **kwargs,
-) -> RunResult:
+) -> RunResult | NoFit:
     """Plan the named workload (with the runtime's per-token host cost) and emulate it;
     ``kwargs`` are :func:`emulate`'s (trace, samples, breakdown)."""
     plan = build_plan(workload, model, opts, token_us=cfg.runtime.token_us)

@@ -131,7 +131,7 @@ def test_energy():
     result.assert_outcomes(failed=2)
     for test in ("test_latency", "test_energy"):
         (line,) = failure_lines(result, test)
-        assert line.startswith("does not fit: peak memory ") and "GB available" in line
+        assert line.startswith("does not fit: needs ") and "GB usable (model " in line
 
 
 def test_mistyped_options_are_one_line(pytester):

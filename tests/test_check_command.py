@@ -50,7 +50,8 @@ def test_a_breach_or_no_fit_exits_1(tmp_path, capsys):
     ]
     assert rows["tight"]["failure"].startswith("p95_ms: emulated ")
     assert rows["tight"]["figures"]["p95_ms"]["budget"] == 0.001
-    assert rows["huge"]["failure"].startswith("does not fit: peak memory ")
+    assert rows["huge"]["failure"].startswith("does not fit: needs ")
+    assert rows["huge"]["figures"]["p95_ms"]["emulated"] is None  # not emulated
 
 
 def test_bad_input_exits_2_in_one_line(tmp_path, capsys):

@@ -84,6 +84,8 @@ def test_a_model_that_does_not_fit_fails_every_budget(capsys, tmp_path, tiny_vla
     assert code == 0, err
     line = out.splitlines()[1]
     assert "False" in line and line.count("fail (does not fit)") == 2
+    (row,) = json.loads((tmp_path / "r" / "summary.json").read_text())["rows"]
+    assert row["p95_ms"] is None and row["energy_mj_per_step"] is None  # listed, not emulated
 
 
 def test_default_folder_is_named_by_the_settings(capsys, arch, tmp_path, monkeypatch):

@@ -98,7 +98,8 @@ def test_nav_step_fp16_nx_hot_with_trace(capsys, here):
     argv = ["emulate", "--arch", "openvla-7b", "--precision", "fp16", "--profile",
             "jetson-orin-nx-16gb", "--power-mode", "25W", "--workload", "nav-step",
             "--ambient-c", "45", "--cooling", "passive", "--period-ms", "200",
-            "--trace-out", "step.json", "--steps", "50", "--json", "--samples"]  # fmt: skip
+            "--trace-out", "step.json", "--steps", "50", "--json", "--samples",
+            "--ignore-memory"]  # fmt: skip
     check("emulate-nav-fp16-nx.json", cli(capsys, *argv))
     check("emulate-nav-fp16-nx.trace.json", (here / "step.json").read_text())
 

@@ -37,6 +37,10 @@ def _row(budget, summary: dict, failure: str | None) -> dict:
     }
 
 
+def _figure(value: float | None) -> str:
+    return "-" if value is None else f"{value:.2f}"  # None: not emulated, it does not fit
+
+
 def _table(rows: list[dict]) -> str:
     head = ("name", "model", "profile", "mode", "workload", "emulated / budget", "verdict")
     body = [
@@ -46,7 +50,9 @@ def _table(rows: list[dict]) -> str:
             r["profile"],
             r["power_mode"],
             r["workload"],
-            "  ".join(f"{k} {f['emulated']:.2f}/{f['budget']:g}" for k, f in r["figures"].items()),
+            "  ".join(
+                f"{k} {_figure(f['emulated'])}/{f['budget']:g}" for k, f in r["figures"].items()
+            ),
             r["verdict"],
         )  # fmt: skip
         for r in rows

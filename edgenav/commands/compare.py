@@ -33,7 +33,7 @@ _names = comma_list(str, "names")
 # such as --trace-out are compare's own)
 PASSED = ("runtime", "workload", "prompt_tokens", "new_tokens", "steps", "exit_layers",
           "exit_probs", "depth_trace", "cpu_load", "ambient_c", "cooling", "clock_cap",
-          "no_thermal", "period_ms", "nf4_kernel", "seed")  # fmt: skip
+          "no_thermal", "period_ms", "nf4_kernel", "ignore_memory", "seed")  # fmt: skip
 # (option, row column, unit) for each budget; a row passes when its value is at most the budget
 BUDGETS = (("p95_ms", "p95_ms", "ms"), ("memory_gb", "peak_memory_gb", "GB"),
            ("energy_mj", "energy_mj_per_step", "mJ"))  # fmt: skip
@@ -92,22 +92,25 @@ def cell_args(args: argparse.Namespace, cell: Cell) -> argparse.Namespace:
 
 
 def _row(cell: Cell, summary: dict, budgets: dict[str, float]) -> dict:
+    """One configuration's row; one that does not fit (not emulated) has no latency, depth or
+    energy (None) and fails every budget."""
     mem = summary["memory"]
+    latency = summary.get("latency_ms", {})
     row = {
         "config": cell.label,
         "profile": cell.profile,
         "power_mode": summary["inputs"]["power_mode"],
-        "p95_ms": summary["latency_ms"]["p95"],
-        "mean_ms": summary["latency_ms"]["mean"],
-        "mean_depth": summary["mean_exit_layer"],
+        "p95_ms": latency.get("p95"),
+        "mean_ms": latency.get("mean"),
+        "mean_depth": summary.get("mean_exit_layer"),
         "peak_memory_gb": summary["peak_memory_gb"],
         "fits": mem["fits"],
-        "energy_mj_per_step": summary["energy_mj_per_step"],
+        "energy_mj_per_step": summary.get("energy_mj_per_step"),
         "parts": summary["inputs"].get("parts", {}),
     }
     for option, column, _ in BUDGETS:
         if option in budgets:
-            passed = row[column] <= budgets[option]
+            passed = mem["fits"] and row[column] <= budgets[option]
             row[f"{option}_verdict"] = NO_FIT if not mem["fits"] else "pass" if passed else "fail"
     return row
 
@@ -139,7 +142,9 @@ def compare(args: argparse.Namespace) -> dict:
     for cell in grid(args):
         result = emulate.run(cell_args(args, cell))
         rows.append(_row(cell, result.summary(), budgets))
-    rows.sort(key=lambda r: (r["p95_ms"], r["config"], r["profile"], r["power_mode"]))
+    # by p95; the configurations that do not fit (no p95) last
+    rows.sort(key=lambda r: (r["p95_ms"] is None, r["p95_ms"] or 0.0, r["config"], r["profile"],
+                             r["power_mode"]))  # fmt: skip
     settings = {k: v for k, v in vars(args).items() if k not in ("func", "json", "debug")}
     return {"settings": settings, "budgets": budgets, "rows": rows}
 
@@ -159,6 +164,8 @@ def table(result: dict) -> str:
 
 
 def _fmt(value) -> str:
+    if value is None:  # not emulated: the configuration does not fit
+        return "-"
     return f"{value:.2f}" if isinstance(value, float) else str(value)
 
 
@@ -184,7 +191,7 @@ def _plot(result: dict, path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    for r in result["rows"]:
+    for r in (r for r in result["rows"] if r["p95_ms"] is not None):  # not fitting: no p95
         ax.scatter(r["peak_memory_gb"], r["p95_ms"], marker="o" if r["fits"] else "x")
         label = f"{r['config']} {r['profile'].removeprefix('jetson-')} {r['power_mode']}"
         ax.annotate(label, (r["peak_memory_gb"], r["p95_ms"]), fontsize=7)

@@ -17,6 +17,7 @@ from edgenav.commands.args import comma_list
 from edgenav.errors import EdgeNavError
 from edgenav.model.variant_table import VARIANTS, get_variant
 from orin_emu.formats import FORMATS
+from orin_emu.report import NoFit
 from orin_emu.runtime import NF4_KERNELS, RUNTIMES
 from orin_emu.workload import DEFAULT_STEPS, WORKLOADS
 
@@ -104,6 +105,7 @@ def inputs_echo(args: argparse.Namespace, model, mode: str, cfg=None) -> dict:
         "clock_cap",
         "period_ms",
         "nf4_kernel",
+        "ignore_memory",
         "seed",
     )
     echo = {k: getattr(args, k, None) for k in keys}
@@ -118,7 +120,7 @@ def inputs_echo(args: argparse.Namespace, model, mode: str, cfg=None) -> dict:
     return {k: list(v) if isinstance(v, tuple) else v for k, v in echo.items()}
 
 
-def run(args: argparse.Namespace) -> RunResult:
+def run(args: argparse.Namespace) -> RunResult | NoFit:
     """Build the plan and the config from parsed arguments and emulate (shared with tests)."""
     from orin_emu.formats import get_format
     from orin_emu.profile import load_profile
@@ -154,6 +156,7 @@ def run(args: argparse.Namespace) -> RunResult:
         thermal=not args.no_thermal,
         period_ms=args.period_ms,
         seed=args.seed,
+        ignore_memory=args.ignore_memory,
     )
     opts = WorkloadOptions(
         steps=args.steps,
@@ -258,6 +261,9 @@ def plot_roofline(bd: StepBreakdown, path: str) -> None:
 
 
 BREAKDOWN_TOP = 25  # kernels in the text table (the JSON has them all)
+# Exit status of a configuration that does not fit in the module's memory (nothing emulated);
+# 0 is a run, 1 a budget breach (`edgenav check`), 2 bad input (edgenav.cli).
+EXIT_NO_FIT = 3
 
 
 def _main(args: argparse.Namespace) -> int:
@@ -268,6 +274,9 @@ def _main(args: argparse.Namespace) -> int:
     if args.plot and not str(args.plot).lower().endswith(".png"):
         raise EdgeNavError(f"--plot {args.plot}: expected a .png file name")
     result = run(args)
+    if isinstance(result, NoFit):  # a real module fails to load it: no figures to report
+        print(json.dumps(result.summary()) if args.json else result.table())
+        return EXIT_NO_FIT
     if args.plot:
         plot_roofline(result.breakdown, args.plot)
     if args.json:
@@ -314,8 +323,8 @@ def _workloads_epilog() -> str:
 EXAMPLES = """examples:
   edgenav emulate --arch openvla-7b --precision nf4 --profile jetson-agx-orin-32gb \\
       --workload nav-step --exit-layers 6,12,18 --exit-probs 0.3,0.1,0.05
-  edgenav emulate --arch openvla-7b --profile jetson-orin-nx-16gb --power-mode 25W \\
-      --workload nav-step --ambient-c 45 --cooling passive --steps 2000
+  edgenav emulate --arch openvla-7b --precision nf4 --profile jetson-orin-nx-16gb \\
+      --power-mode 25W --workload nav-step --ambient-c 45 --cooling passive --steps 2000
   edgenav emulate --onnx model.onnx --profile jetson-orin-nano-8gb --workload single-pass \\
       --breakdown --plot roofline.png --trace-out trace.json --trace-steps 3"""
 
@@ -426,6 +435,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         choices=NF4_KERNELS,
         default="bnb",
         help="how NF4 GEMMs run; choices: %(choices)s (default: %(default)s)",
+    )
+    p.add_argument(
+        "--ignore-memory",
+        action="store_true",
+        help="emulate a configuration that does not fit in the module's memory anyway (default: "
+        f"report 'does not fit' and exit {EXIT_NO_FIT})",
     )
     p.add_argument("--seed", type=int, default=0, help="random seed (default: %(default)s)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")

@@ -211,3 +211,28 @@ def test_json_has_per_step_samples_only_on_request(env, capsys):
     assert code == 0 and len(samples) == 40 and min(samples) > 0
     code, out, err = run(capsys, *nav(env, "--samples"))
     assert code == 2 and "--samples" in err and len(err.strip().splitlines()) == 1
+
+
+def test_a_config_that_does_not_fit_is_an_outcome_not_figures(env, capsys, tmp_path):
+    """A 1M-token vocabulary at width 4096 (8.2 GB of FP16 embeddings) on an 8 GB Nano: a real
+    module fails to load it, so there is one line and exit status 3, ``fits: false`` and no
+    latency in --json; --ignore-memory emulates it anyway (old code: exit 0 with latencies)."""
+    cfg = json.loads(open(env["llm"]).read()) | {"vocab_size": 1_000_000, "hidden_size": 4096}
+    big = tmp_path / "big.json"
+    big.write_text(json.dumps(cfg | {"name": "tiny-llm-wide-vocab"}))
+    argv = ["emulate", "--arch", big, "--precision", "fp16", "--profile", "jetson-orin-nano-8gb",
+            "--workload", "llm-decode", "--steps", "2", "--new-tokens", "2"]  # fmt: skip
+    code, out, err = run(capsys, *argv)
+    assert (code, err) == (3, "")
+    (line,) = out.splitlines()
+    assert line.startswith("does not fit: needs ") and line.endswith(", module has 6.80 GB usable")
+    code, out, _ = run(capsys, *argv, "--json")
+    s = json.loads(out)
+    assert code == 3 and s["fits"] is False and s["peak_memory_gb"] > 8.2
+    assert s["does_not_fit"] == line and not {"latency_ms", "decode_tokens_per_s"} & set(s)
+    code, out, _ = run(capsys, *argv, "--json", "--ignore-memory")
+    s = json.loads(out)
+    assert code == 0 and s["fits"] is False and s["latency_ms"]["p95"] > 0
+    assert any(w.startswith(line) for w in s["warnings"])
+    code, out, _ = run(capsys, *nav(env, "--json"))
+    assert code == 0 and json.loads(out)["fits"] is True
