@@ -18,12 +18,19 @@ about dP * R_jh within a second, while the heatsink drifts over minutes.
 Governor (Linux thermal step_wise): every dvfs_interval_ms, above trip_c with Tj not falling
 since the last poll -> one ladder step down; below release_c -> one step up (never above the
 clock cap); otherwise hold.
+
+Thermal start (``THERMAL_STARTS``, or a temperature in C): "cold" puts both nodes at ambient;
+a temperature puts both there (a module already warm, the governor at the cap); "steady" is the
+state a long run converges to, the fixed point of power -> temperature -> clock: the highest
+ladder step at or below the cap whose steady junction temperature (ambient + P(f) * R) does not
+pass trip_c, both nodes at that step's steady temperatures. The heatsink's time constant is
+minutes, so without it a run of a few thousand steps never reaches the throttled state.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
 from orin_emu.errors import EmuError
@@ -138,10 +145,15 @@ class TwoNodeRC:
 
 
 CLOCK_CAP = (0.05, 1.0)  # a fixed cap below 5% of the top clock is no sensible experiment
+THERMAL_STARTS = ("cold", "steady")  # or a start temperature in C (see the module docstring)
 
 
 def check_thermal_options(
-    profile: Profile, ambient_c: float | None, cooling: str | None, clock_cap: float
+    profile: Profile,
+    ambient_c: float | None,
+    cooling: str | None,
+    clock_cap: float,
+    thermal_start: str | float = "cold",
 ) -> tuple[float, str]:
     """(ambient C, cooling) after the defaults; the one check of these options, shared by the
     simulator's config and the thermal model. One-line EmuError naming the flag."""
@@ -150,6 +162,17 @@ def check_thermal_options(
     if not AMBIENT_C[0] <= ambient <= AMBIENT_C[1]:  # also rejects NaN
         raise EmuError(
             f"--ambient-c {ambient_c}: must be in [{AMBIENT_C[0]:g}, {AMBIENT_C[1]:g}] C"
+        )
+    if isinstance(thermal_start, str):
+        if thermal_start not in THERMAL_STARTS:
+            raise EmuError(
+                f"--thermal-start {thermal_start!r}: allowed: {', '.join(THERMAL_STARTS)} or a "
+                "temperature in C"
+            )
+    elif not ambient <= thermal_start < th.shutdown_c:  # also rejects NaN
+        raise EmuError(
+            f"--thermal-start {thermal_start}: a start temperature must be in [ambient "
+            f"{ambient:g}, shutdown {th.shutdown_c:g}) C"
         )
     cooling = th.default_cooling if cooling is None else cooling
     if cooling not in th.r_c_per_w:
@@ -204,6 +227,24 @@ class ThermalModel:
 
     def steady_state_c(self, power_w: float) -> float:
         return self.ambient_c + power_w * self.r
+
+    def start(self, how: str | float, power_at: Callable[[float], float]) -> None:
+        """Set the state a run starts in (see the module docstring); ``power_at(clock_mhz)`` is
+        the workload's mean module power at a GPU clock (only "steady" asks for it)."""
+        if how == "cold":
+            return
+        if how != "steady":
+            self._set(float(how), float(how))
+            return
+        level = self.cap_level
+        while level > 0 and self.steady_state_c(power_at(self.ladder[level])) > self.params.trip_c:
+            level -= 1  # the governor steps down until the steady temperature holds below trip
+        watts = power_at(self.ladder[level])
+        self.level = level
+        self._set(self.steady_state_c(watts), self.ambient_c + watts * self.rc.r_ha)
+
+    def _set(self, junction_c: float, heatsink_c: float) -> None:
+        self.temp_c, self.heatsink_c, self._last_poll_c = junction_c, heatsink_c, junction_c
 
     def step(self, dt_s: float, power_w: float) -> None:
         """Advance dt_s seconds at constant module power, letting the governor act on its ticks."""

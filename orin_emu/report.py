@@ -64,6 +64,7 @@ class RunResult:
     throughput_unit: str = "TFLOPS"  # "TOPS" where the priced format does integer math
     duration_s: float = 0.0  # emulated time of the whole run
     thermal_tau_s: float | None = None  # the thermal model's slow time constant (None: off)
+    thermal_start: str | float = "cold"  # the state the run started in (power.THERMAL_STARTS)
     breakdown: StepBreakdown | None = None  # one full-depth step kernel by kernel, on request
 
     @property
@@ -117,14 +118,15 @@ class RunResult:
                 f"budget of {pw['budget']:.0f} W: a real module would cap its clocks"
             )
         settle = self.settle_s
-        if settle is not None and self.duration_s < settle:
+        if settle is not None and self.duration_s < settle and self.thermal_start != "steady":
             step_s = self.duration_s / max(self.metrics.steps, 1)
             need = math.ceil(settle / step_s) if step_s > 0 else 0
             out.append(
                 f"the run emulates {self.duration_s:.3g} s, short of the {settle:.0f} s the "
                 f"thermal model needs to approach steady state ({SETTLE_TIME_CONSTANTS:g} x "
                 f"its {self.thermal_tau_s:.0f} s heatsink time constant): temperature and "
-                f"throttling are not settled; run more --steps (about {need})"
+                f"throttling are not settled; start from the steady state with --thermal-start "
+                f"steady, or run more --steps (about {need})"
             )
         return out
 

@@ -80,6 +80,7 @@ class SimConfig:
     cooling: str | None = None
     clock_cap: float = 1.0
     thermal: bool = True
+    thermal_start: str | float = "cold"  # "cold", "steady" or a temperature in C (power.py)
     period_ms: float | None = None
     seed: int = 0
     jitter: float = JITTER_SIGMA
@@ -103,7 +104,13 @@ class SimConfig:
             raise EmuError(f"--period-ms {self.period_ms}: must be in (0, 3600000]")
         if self.nf4_kernel not in NF4_KERNELS:
             raise EmuError(f"--nf4-kernel {self.nf4_kernel!r}: allowed: {', '.join(NF4_KERNELS)}")
-        check_thermal_options(self.profile, self.ambient_c, self.cooling, self.clock_cap)
+        check_thermal_options(
+            self.profile, self.ambient_c, self.cooling, self.clock_cap, self.thermal_start
+        )
+        if not self.thermal and self.thermal_start != "cold":
+            raise EmuError(
+                f"--thermal-start {self.thermal_start}: needs the thermal model (drop --no-thermal)"
+            )
         self.profile.mode(self.power_mode)  # unknown power mode: EmuError naming the allowed
         check_seed(self.seed)
 
@@ -284,13 +291,32 @@ class Simulator:
         self.rec = Recorder(samples)
 
     def _make_thermal(self) -> ThermalModel:
-        return ThermalModel(
+        thermal = ThermalModel(
             self.profile,
             self.mode,
             ambient_c=self.cfg.ambient_c,
             cooling=self.cfg.cooling,
             clock_cap=self.cfg.clock_cap,
         )
+        thermal.start(self.cfg.thermal_start, self._mean_power_w)
+        return thermal
+
+    def _mean_power_w(self, clock_mhz: float) -> float:
+        """Mean module power of the plan's steps at a GPU clock, as the governor integrates it:
+        each route weighted by the steps that take it, a step lasting at least the control
+        period, background bursts at their on-fraction (their slowdown left out)."""
+        plan, load = self.plan, self.cfg.cpu_load
+        base = (1 - load) * self.host.base_power_w(False, clock_mhz)
+        base += load * self.host.base_power_w(True, clock_mhz)
+        sync = self.runtime.sync_us * 1e-6 * self.pricer.cpu_scale
+        period = self.cfg.period_ms * 1e-3 if self.cfg.period_ms else 0.0
+        counts = np.bincount(plan.step_routes, minlength=len(plan.routes)).tolist()
+        wall = joules = 0.0
+        for route, n in zip(plan.routes, counts, strict=True):
+            units = [self.pricer.units(i, clock_mhz, 1.0) for i in route]
+            wall += n * max(sum(u.finish_s(1.0) + sync for u in units), period)
+            joules += n * sum(u.energy_j for u in units)
+        return base + joules / wall if wall > 0 else base
 
     def _cost(self, index: int) -> tuple[float, float, float]:
         """(GPU drain time, dynamic energy, FLOPs) of a chunk in the current state, cached."""
@@ -486,6 +512,7 @@ def emulate(
         throughput_unit=_throughput_unit(model, cfg),
         duration_s=sim.env.now,
         thermal_tau_s=sim.thermal.rc.time_constants_s[1] if sim.thermal else None,
+        thermal_start=cfg.thermal_start,
         breakdown=step_breakdown(sim.pricer, plan, sim.cap_mhz) if breakdown else None,
     )
     if trace_out:

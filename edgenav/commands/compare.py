@@ -33,7 +33,8 @@ _names = comma_list(str, "names")
 # such as --trace-out are compare's own)
 PASSED = ("runtime", "workload", "prompt_tokens", "new_tokens", "steps", "exit_layers",
           "exit_probs", "depth_trace", "cpu_load", "ambient_c", "cooling", "clock_cap",
-          "no_thermal", "period_ms", "nf4_kernel", "ignore_memory", "seed")  # fmt: skip
+          "no_thermal", "thermal_start", "period_ms", "nf4_kernel", "ignore_memory",
+          "seed")  # fmt: skip
 # (option, row column, unit) for each budget; a row passes when its value is at most the budget
 BUDGETS = (("p95_ms", "p95_ms", "ms"), ("memory_gb", "peak_memory_gb", "GB"),
            ("energy_mj", "energy_mj_per_step", "mJ"))  # fmt: skip

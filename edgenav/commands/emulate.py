@@ -103,6 +103,7 @@ def inputs_echo(args: argparse.Namespace, model, mode: str, cfg=None) -> dict:
         "ambient_c",
         "cooling",
         "clock_cap",
+        "thermal_start",
         "period_ms",
         "nf4_kernel",
         "ignore_memory",
@@ -154,6 +155,7 @@ def run(args: argparse.Namespace) -> RunResult | NoFit:
         cooling=args.cooling,
         clock_cap=args.clock_cap,
         thermal=not args.no_thermal,
+        thermal_start=args.thermal_start,
         period_ms=args.period_ms,
         seed=args.seed,
         ignore_memory=args.ignore_memory,
@@ -425,6 +427,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--no-thermal", action="store_true", help="no thermal model / DVFS (default: modelled)"
     )
     p.add_argument(
+        "--thermal-start",
+        type=_thermal_start,
+        default="cold",
+        metavar="cold|steady|C",
+        help="thermal state at step 0: cold (ambient), steady (where the workload's mean power "
+        "settles, throttled if it throttles: a long mission in a short run) or a die/heatsink "
+        "temperature in C (default: %(default)s)",
+    )
+    p.add_argument(
         "--period-ms",
         type=float,
         default=None,
@@ -469,6 +480,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="FILE.png",
         help="with --breakdown: write a roofline plot of the step's kernels",
     )
+
+
+def _thermal_start(text: str) -> str | float:
+    """--thermal-start: a THERMAL_STARTS name or a temperature (the range is SimConfig's check)."""
+    from orin_emu.power import THERMAL_STARTS
+
+    if text in THERMAL_STARTS:
+        return text
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: expected {', '.join(THERMAL_STARTS)} or a temperature in C"
+        ) from None
 
 
 def _positive_int(text: str) -> int:

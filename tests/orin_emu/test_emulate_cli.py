@@ -166,6 +166,9 @@ def test_single_pass_onnx(env, capsys, tmp_path):
         (["--ambient-c", "400"], "--ambient-c"),
         (["--exit-probs", "0.4,,0.2"], "empty item"),  # the empty item was silently dropped
         (["--exit-layers", "1,2,"], "empty item"),
+        (["--thermal-start", "warm"], "--thermal-start"),
+        (["--thermal-start", "10"], "--thermal-start 10.0"),  # below the 25 C ambient
+        (["--thermal-start", "steady", "--no-thermal"], "needs the thermal model"),
     ],
 )
 def test_bad_numbers_and_names_exit_2_with_one_line(env, capsys, extra, where):
@@ -236,3 +239,9 @@ def test_a_config_that_does_not_fit_is_an_outcome_not_figures(env, capsys, tmp_p
     assert any(w.startswith(line) for w in s["warnings"])
     code, out, _ = run(capsys, *nav(env, "--json"))
     assert code == 0 and json.loads(out)["fits"] is True
+
+
+def test_thermal_start_is_echoed_and_starts_there(env, capsys):
+    code, out, _ = run(capsys, *nav(env, "--json", "--thermal-start", "70"))
+    s = json.loads(out)
+    assert code == 0 and s["inputs"]["thermal_start"] == 70.0 and s["timeline"]["temp_c"][0] == 70

@@ -16,6 +16,7 @@ from orin_emu.hardware import KernelTable
 from orin_emu.power import (
     Activity,
     ThermalModel,
+    check_thermal_options,
     cpu_core_power_w,
     gpu_voltage_frac,
     module_power_w,
@@ -106,6 +107,29 @@ def test_sustained_overload_settles_at_an_intermediate_clock_near_the_trip():
     assert max(t for t, _ in log) < trip + 1 and not th.shutdown
 
 
+def test_steady_start_is_where_a_long_run_settles():
+    """--thermal-start steady: the fixed point power -> temperature -> clock is the step the
+    3-hour run above settles on, both nodes at that step's steady temperatures; a number is
+    both nodes at that temperature, the governor at the cap (old code: every run began cold)."""
+    mode, watts = _clock_power(AGX, "MAXN")
+    ladder = mode.gpu_clock_steps_mhz
+    th = ThermalModel(AGX, mode, ambient_c=50.0, cooling="passive")
+    expect = max(f for f in ladder if th.steady_state_c(watts[f]) <= AGX.thermal.trip_c)
+    th.start("steady", lambda f: watts[f])
+    assert th.clock_mhz == expect and th.throttled
+    assert th.temp_c == pytest.approx(th.steady_state_c(watts[expect]))
+    assert th.heatsink_c == pytest.approx(50.0 + watts[expect] * th.rc.r_ha)
+    before = (th.temp_c, th.heatsink_c)
+    th.step(600.0, watts[expect])  # ten minutes at that power: nothing moves
+    assert (th.temp_c, th.heatsink_c) == pytest.approx(before) and th.clock_mhz == expect
+    cool = ThermalModel(AGX, mode, ambient_c=25.0, cooling="fan")
+    cool.start("steady", lambda f: watts[f])  # below the trip at the cap: no throttling
+    assert cool.clock_mhz == ladder[-1] and cool.temp_c < AGX.thermal.trip_c
+    warm = ThermalModel(AGX, mode, ambient_c=25.0)
+    warm.start(70.0, lambda f: pytest.fail("a temperature start needs no power"))
+    assert (warm.temp_c, warm.heatsink_c, warm.clock_mhz) == (70.0, 70.0, ladder[-1])
+
+
 def test_rising_above_trip_steps_down_once_per_poll():
     th = ThermalModel(NX, SUPER)
     p = 40.0  # more than the heatsink sheds at 80 C: the junction keeps rising
@@ -177,6 +201,16 @@ def test_shutdown_flag():
 def test_bad_thermal_options(kwargs, match):
     with pytest.raises(EmuError, match=match):
         ThermalModel(NX, SUPER, **kwargs)
+
+
+@pytest.mark.parametrize(
+    ("start", "match"),
+    [("warm", "'warm': allowed: cold, steady or a temperature"), (20.0, "must be in \\[ambient 25"),
+     (105.0, "shutdown 105\\) C"), (float("nan"), "--thermal-start nan")],
+)  # fmt: skip
+def test_bad_thermal_start(start, match):
+    with pytest.raises(EmuError, match=match):
+        check_thermal_options(NX, None, None, 1.0, start)
 
 
 def test_passive_runs_hotter_than_fan():

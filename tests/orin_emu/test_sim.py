@@ -238,3 +238,26 @@ def test_energy_follows_depth(model, profile):
     assert by_route == sorted(by_route) and by_route[0] > 0
     mean_w = rec.energy_j.sum() / rec.latency_s.sum()
     assert profile.power.static_w < mean_w < 3 * profile.mode().power_budget_w
+
+
+def test_steady_thermal_start_throttles_a_short_hot_run(fake_model):
+    """45 C, passive, 200 steps: from cold the heatsink (minutes) barely warms and the clock
+    stays at the cap; from the steady state of the same workload the run is throttled from step
+    0 (a lower clock, a higher latency), and the 'not settled' warning is gone."""
+    nx = load_profile("jetson-orin-nx-16gb")
+    model = fake_model(layers=8, d=1024, exits=EXITS)
+    plan = nav_plan(model)
+    runs = {}
+    for start in ("cold", "steady"):
+        cfg = SimConfig(profile=nx, ambient_c=45.0, cooling="passive", thermal_start=start)
+        runs[start] = emulate(model, plan, cfg)
+    cold, steady = runs["cold"], runs["steady"]
+    top = nx.mode().gpu_max_mhz
+    assert {c for _, _, c in cold.timeline.rows()} == {top}
+    assert max(c for _, _, c in steady.timeline.rows()) < top
+    assert steady.metrics.latency.mean() > cold.metrics.latency.mean() * 1.1
+    assert steady.timeline.rows()[0][1] > nx.thermal.release_c  # starts hot
+    assert any("--thermal-start steady" in w for w in cold.warnings())
+    assert not any("steady state" in w for w in steady.warnings())
+    with pytest.raises(EmuError, match="needs the thermal model"):
+        SimConfig(profile=nx, thermal=False, thermal_start="steady")
