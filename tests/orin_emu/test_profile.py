@@ -74,10 +74,10 @@ def test_small_modules_match_orin_md():
     )
     assert nx.mode("MAXN_SUPER").gpu_max_mhz == 1173
     assert nx.mode("MAXN_SUPER").dram_bw_gbs == pytest.approx(102.4, abs=0.1)
-    assert set(nx.power_modes) == {"15W", "25W", "MAXN", "40W", "MAXN_SUPER"}
+    assert set(nx.power_modes) == {"10W", "15W", "25W", "MAXN", "40W", "MAXN_SUPER"}
     assert nano.mode("15W").dram_bw_gbs == pytest.approx(68.3, abs=0.1)
     assert nano.mode("MAXN_SUPER").gpu_max_mhz == 1020
-    assert set(nano.power_modes) == {"15W", "25W", "MAXN_SUPER"}
+    assert set(nano.power_modes) == {"7W", "15W", "25W", "MAXN_SUPER"}
     assert agx32.mode("MAXN").sm_online == 14 and agx32.mode("MAXN").gpu_max_mhz == 930
     assert nx.l2_bytes == nano.l2_bytes == 2 * 2**20
 
@@ -172,3 +172,70 @@ def test_ambient_loads_iff_in_range(ambient, tmp_path_factory):
     else:
         with pytest.raises(EmuError, match="thermal.ambient_c"):
             load_profile(str(path))
+
+
+# What the public nvpmodel files cap, per profile and mode (nvpmodel.md, from
+# LineageOS/android_device_nvidia_concord nvpmodel/*.conf): (TPCs online, GPU max MHz, EMC max
+# MHz, CPU cores online, CPU max MHz); None where the file says "no cap" (-1, or EMC 0), which
+# the profiles fill with the SKU maximum (orin.md). AGX 64GB: the P3701-0000 devkit-module file
+# (no P3701-0005 file exists); NX 16GB 40W/MAXN_SUPER: the NX 8GB Super file (no P3767-0000
+# Super file in the repo), whose 6 online cores are the NX 8GB's, so its core count is not held.
+NVPMODEL = {
+    "jetson-agx-orin-64gb": {
+        "MAXN": (8, None, None, 12, None),
+        "50W": (8, 816, None, 12, 1497.6),
+        "30W": (4, 612, None, 8, 1728),
+        "15W": (3, 408, 2133, 4, 1113.6),
+    },
+    "jetson-agx-orin-32gb": {
+        "MAXN": (7, None, None, 8, None),
+        "40W": (7, 816, None, 8, 1497.6),
+        "30W": (4, 612, None, 8, 1728),
+        "15W": (3, 408, 2133, 4, 1113.6),
+    },
+    "jetson-orin-nx-16gb": {
+        "MAXN": (4, None, None, 8, None),
+        "10W": (2, 612, 2133, 4, 1190.4),
+        "15W": (2, 612, None, 4, 1651.2),
+        "25W": (4, 408, None, 8, 1497.6),
+        "40W": (4, 1173, None, None, 1984),
+        "MAXN_SUPER": (4, None, None, None, None),
+    },
+    "jetson-orin-nano-8gb": {
+        "7W": (2, 408, 2133, 4, 960),  # nvpmodel_p3767_0003.conf (the Super file has no 7W)
+        "15W": (4, 612, 2133, 6, 1497.6),  # nvpmodel_p3767_0003_super.conf from here on
+        "25W": (4, 918, 3199, 6, 1344),
+        "MAXN_SUPER": (4, None, None, 6, None),
+    },
+}
+
+
+@pytest.mark.parametrize("name", sorted(NVPMODEL))
+def test_every_mode_is_the_nvpmodel_file(name):
+    """Each mode's TPCs, GPU clock, EMC cap and CPU cores/clock are the nvpmodel file's (old
+    profiles: NX 10W and Nano 7W missing, Nano CPU clocks assumed, NX 40W GPU 1020 assumed)."""
+    p = load_profile(name)
+    assert set(p.power_modes) == set(NVPMODEL[name])
+    for mode, caps in NVPMODEL[name].items():
+        m = p.mode(mode)
+        have = (m.tpc_online, m.gpu_max_mhz, m.emc_max_mhz, m.cpu_cores_online, m.cpu_max_mhz)
+        for key, want, got in zip(("tpc", "gpu", "emc", "cores", "cpu"), caps, have, strict=True):
+            assert want is None or got == want, (mode, key)
+        sources = [p.sources[f"power_modes.{mode}.{k}"] for k in ("tpc_online", "gpu_max_mhz")]
+        assert all(s.startswith("nvpmodel.md: ") and "verify" not in s for s in sources)
+
+
+@pytest.mark.parametrize(
+    ("name", "low", "next_up"),
+    [("jetson-orin-nx-16gb", "10W", "15W"), ("jetson-orin-nano-8gb", "7W", "15W")],
+)
+def test_new_low_power_modes_load_and_emulate(fake_model, name, low, next_up):
+    """NX 10W and Nano 7W (new): they emulate, slower than the next mode up (fewer TPCs or a
+    lower EMC cap) and within their budget."""
+    from orin_emu.budgets import emulate_summary
+
+    runs = {m: emulate_summary(fake_model(), profile=name, power_mode=m, steps=20, thermal=False)
+            for m in (low, next_up)}  # fmt: skip
+    assert runs[low]["fits"] and runs[low]["inputs"]["power_mode"] == low
+    assert runs[low]["latency_ms"]["mean"] > runs[next_up]["latency_ms"]["mean"]
+    assert runs[low]["power_w"]["budget"] == float(low[:-1])
