@@ -32,6 +32,7 @@ from orin_emu.power import (
     ThermalModel,
     cpu_rail_power_w,
     gpu_rail_power_w,
+    gpu_voltage_frac,
     module_power_w,
 )
 from orin_emu.profile import Profile, clear_caches, load_profile
@@ -374,9 +375,10 @@ CPU_CUBE = "assumption: P ~ f V^2 with V ~ f near the top: scaled by (f_max / 22
 ZERO_PJ = {"pj_per_flop_fp16": 0.0, "pj_per_flop_int8": 0.0, "pj_per_flop_fp32": 0.0}
 
 
-def _pj_fit(measured_w: float, rest_w: float, act: Activity) -> float:
-    """pJ/FLOP that closes measured = rest + pJ x FLOP/s (at the top clock, V = Vmax)."""
-    return (measured_w - rest_w) / (act.flops_per_s["fp16"] * 1e-12)
+def _pj_fit(measured_w: float, rest_w: float, act: Activity, v2: float) -> float:
+    """pJ/FLOP at Vmax that closes measured = rest + pJ x v^2 x FLOP/s, ``v2`` the V^2 factor
+    at the point's clock (a module whose top clock is below the silicon's runs below Vmax)."""
+    return (measured_w - rest_w) / (act.flops_per_s["fp16"] * 1e-12 * v2)
 
 
 def fit_power(eff: GpuEfficiency) -> dict[str, dict[str, Any]]:
@@ -386,8 +388,9 @@ def fit_power(eff: GpuEfficiency) -> dict[str, dict[str, Any]]:
     cpu_w = measured("agx32-maxn-cpu-rail") / m.cpu_cores_online  # all cores busy at the top
     act = gemm_activity(agx, agx_mode, eff=eff)
     agx0 = replace(agx, power=replace(agx.power, **ZERO_PJ))
+    rest = gpu_rail_power_w(agx0, m, m.gpu_max_mhz, act)
     pj_agx = _pj_fit(
-        measured("agx32-maxn-gpu-rail"), gpu_rail_power_w(agx0, m, m.gpu_max_mhz, act), act
+        measured("agx32-maxn-gpu-rail"), rest, act, gpu_voltage_frac(agx, m.gpu_max_mhz) ** 2
     )
 
     nx = load_profile("jetson-orin-nx-16gb")
@@ -399,7 +402,8 @@ def fit_power(eff: GpuEfficiency) -> dict[str, dict[str, Any]]:
     nx0 = replace(nx, power=replace(nx.power, cpu_core_active_w=cpu["nx16"], **ZERO_PJ))
     act_nx = gemm_activity(nx, nx_mode.name, NX_SOAK_CPU_THREADS, eff=eff)
     soak_w = measured("nx16-soak.power_w")
-    pj_nx = _pj_fit(soak_w, module_power_w(nx0, nx_mode, nx_mode.gpu_max_mhz, act_nx), act_nx)
+    rest_nx = module_power_w(nx0, nx_mode, nx_mode.gpu_max_mhz, act_nx)
+    pj_nx = _pj_fit(soak_w, rest_nx, act_nx, gpu_voltage_frac(nx, nx_mode.gpu_max_mhz) ** 2)
     stress = STRESS.format(n=GEMM_SIZE)
     out = {}
     for dev, pj, src in (

@@ -5,8 +5,12 @@ Power model (parameters in the profile's [power] table, fitted ones in gpu_effic
       + gpu_busy * gpu_active_w_per_sm * sm_online * (f / f_top) * v^2   (clock tree, SM issue)
       + sum_dtype FLOPs/s * pJ/FLOP * v^2 + DRAM bytes/s * pJ/byte
       + busy CPU cores * cpu_core_active_w * (f_cpu / f_cpu_top) * v_cpu^2
-with v = V/Vmax linear in f from v_min_frac at the lowest clock to 1 at the top (assumption:
-DVFS voltage tables are not published; dynamic energy per operation ~ C V^2).
+Dynamic energy per operation ~ C V^2. The GPU's v = V/Vmax follows a DVFS curve with a floor:
+the rail sits at v_min_frac up to gpu_v_floor_mhz (below it a lower clock saves no voltage, so
+power is linear in f), then V rises linearly in f to Vmax at the module's top clock, as the
+calibration points read it (each fitted at its module's top clock). Voltage tables are not
+published: the floor clock and v_min_frac are assumptions (profiles' [power] sources).
+The CPU's v is linear in f across the profile's CPU caps (same v_min_frac).
 
 Thermal model: two nodes in series, a fast die (junction) on a slow heatsink/module,
   C_die dTj/dt = P - (Tj - Th) / R_jh
@@ -45,9 +49,10 @@ def _voltage_frac(f: float, f_lo: float, f_hi: float, v_min: float) -> float:
 
 
 def gpu_voltage_frac(profile: Profile, clock_mhz: float) -> float:
-    """V/Vmax of the GPU rail at a clock, across the device's DVFS ladder."""
-    ladder = profile.gpu_clock_ladder_mhz
-    return _voltage_frac(clock_mhz, ladder[0], ladder[-1], profile.power.v_min_frac)
+    """V/Vmax of the GPU rail at a clock: the floor up to gpu_v_floor_mhz, then linear in f to
+    Vmax at the device's top clock."""
+    pw, top = profile.power, profile.gpu_clock_ladder_mhz[-1]
+    return _voltage_frac(clock_mhz, pw.gpu_v_floor_mhz, top, pw.v_min_frac)
 
 
 def gpu_dynamic_scales(profile: Profile, mode: PowerMode, clock_mhz: float) -> tuple[float, float]:

@@ -131,7 +131,8 @@ class PowerParams:
     cpu_core_active_w: float  # one A78AE core busy at cpu_max_mhz of MAXN
     # Added by the hardware model:
     gpu_active_w_per_sm: float  # clock tree + SM front end while a kernel runs (top V, f)
-    v_min_frac: float  # DVFS voltage at the lowest clock / top voltage (V linear in f between)
+    v_min_frac: float  # DVFS voltage floor / top voltage (power.py: the V-f curve)
+    gpu_v_floor_mhz: float  # the GPU rail sits at its floor up to this clock (then linear)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -176,6 +177,7 @@ SCHEMA: dict[str, dict[str, Spec]] = {
         "pj_per_dram_byte": ("float", 0, 1e4),
         "cpu_core_active_w": ("float", 0, 100),
         "v_min_frac": ("float", 0.1, 1.0),
+        "gpu_v_floor_mhz": ("float", 1, 5000),
     },
     "power_modes.*": {
         "tpc_online": ("int", 1, 128),

@@ -18,6 +18,7 @@ from orin_emu.power import (
     ThermalModel,
     check_thermal_options,
     cpu_core_power_w,
+    gpu_dynamic_scales,
     gpu_voltage_frac,
     module_power_w,
 )
@@ -221,12 +222,18 @@ def test_passive_runs_hotter_than_fan():
     assert passive.steady_state_c(20.0) > fan.steady_state_c(20.0)
 
 
-def test_voltage_is_linear_in_clock_across_the_ladder():
-    ladder = NX.gpu_clock_ladder_mhz
+def test_voltage_sits_at_the_floor_then_rises_linearly_to_the_top():
+    """DVFS floor: up to gpu_v_floor_mhz a lower clock saves no voltage (dynamic power linear
+    in f), above it V is linear in f to Vmax at the top (old: linear from the lowest step)."""
+    ladder, floor, vmin = NX.gpu_clock_ladder_mhz, NX.power.gpu_v_floor_mhz, NX.power.v_min_frac
+    assert ladder[0] < floor < ladder[-1]
     assert gpu_voltage_frac(NX, ladder[-1]) == 1.0
-    assert gpu_voltage_frac(NX, ladder[0]) == NX.power.v_min_frac
-    mid = (ladder[0] + ladder[-1]) / 2
-    assert gpu_voltage_frac(NX, mid) == pytest.approx((1 + NX.power.v_min_frac) / 2)
+    assert gpu_voltage_frac(NX, ladder[0]) == gpu_voltage_frac(NX, floor) == vmin
+    mid = (floor + ladder[-1]) / 2
+    assert gpu_voltage_frac(NX, mid) == pytest.approx((1 + vmin) / 2)
+    mode = NX.mode("25W")  # 408 MHz, below the floor: activity power proportional to the clock
+    low = [gpu_dynamic_scales(NX, mode, f)[1] for f in (306, 408)]
+    assert low[1] / low[0] == pytest.approx(408 / 306)
     assert cpu_core_power_w(NX, NX.cpu_max_mhz) == NX.power.cpu_core_active_w
     assert cpu_core_power_w(NX, 1497.6) < NX.power.cpu_core_active_w * 1497.6 / NX.cpu_max_mhz
 
