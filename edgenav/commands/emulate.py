@@ -326,7 +326,8 @@ EXAMPLES = """examples:
   edgenav emulate --arch openvla-7b --precision nf4 --profile jetson-agx-orin-32gb \\
       --workload nav-step --exit-layers 6,12,18 --exit-probs 0.3,0.1,0.05
   edgenav emulate --arch openvla-7b --precision nf4 --profile jetson-orin-nx-16gb \\
-      --power-mode 25W --workload nav-step --ambient-c 45 --cooling passive --steps 2000
+      --power-mode 25W --workload nav-step --ambient-c 45 --cooling passive --steps 200 \\
+      --thermal-start steady
   edgenav emulate --onnx model.onnx --profile jetson-orin-nano-8gb --workload single-pass \\
       --breakdown --plot roofline.png --trace-out trace.json --trace-steps 3"""
 

@@ -24,7 +24,6 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from edgenav.errors import EdgeNavError
 from edgenav.model.variant_table import get_variant
 from edgenav.paths import cache_root
 from edgenav.profile.spec import NANO, EmuSpec, EmuUnit, EvalSpec, digest
@@ -113,6 +112,7 @@ def sim_config(emu: EmuSpec, seed: int):
         cooling=emu.cooling,
         clock_cap=emu.clock_cap,
         seed=seed,
+        ignore_memory=True,  # a study prices every cell; its memory.fits says which would load
     )
 
 
@@ -146,8 +146,6 @@ def run_emu_unit(unit: EmuUnit, layers: np.ndarray, meta: dict) -> dict:
         )
         result = run_workload(model, "nav-step", opts, cfg)
     s = result.summary()
-    if not s["fits"]:  # nothing was emulated: a real module could not load the variant
-        raise EdgeNavError(f"{unit.eval.variant} on {unit.emu.profile}: {s['does_not_fit']}")
     steps = pd.DataFrame(
         {
             "latency_ms": result.latency_s * 1e3,
