@@ -150,11 +150,12 @@ def _weights_by_instance(
     the FP16 table. TensorRT and torch-eager keep lm_head FP16: one copy.
     """
     per_segment = model.weight_bytes(precision, runtime=runtime)
-    as_table = model.weight_bytes(get_format("fp16"), runtime=runtime)
     used = {p.segment for chunk in plan.chunks for p in chunk.passes}
+    tied = [s for s in model.manifest.segments if s.shares_weights_with in used]
+    as_table = model.weight_bytes(get_format("fp16"), runtime=runtime) if tied else {}
     out = {}
     for seg in model.manifest.segments:
-        if seg.shares_weights_with in used and per_segment[seg.name] == as_table[seg.name]:
+        if seg in tied and per_segment[seg.name] == as_table[seg.name]:
             continue  # reads the owner's table as stored: no copy of its own
         if seg.name in used:
             out[seg.name] = int(per_segment.get(seg.name, 0)) * seg.copies
