@@ -75,6 +75,7 @@ class RunResult:
     throughput_unit: str = "TFLOPS"  # "TOPS" where the priced format does integer math
     duration_s: float = 0.0  # emulated time of the whole run
     thermal_tau_s: float | None = None  # the thermal model's slow time constant (None: off)
+    thermal_start: str | float = "cold"  # the state the run started in (power.THERMAL_STARTS)
     breakdown: StepBreakdown | None = None  # one full-depth step kernel by kernel, on request
     depth_source: str = ""  # where nav-step's exit depths came from ("" for other workloads)
     fallback_ops: dict[str, int] = field(default_factory=dict)  # op -> nodes priced by fallback
@@ -113,9 +114,15 @@ class RunResult:
         }
 
     def warnings(self) -> list[str]:
-        """What makes the figures less than they seem: ops priced by the fallback, power over
-        budget, an unsettled thermal state."""
+        """What makes the figures less than they seem: ops priced by the fallback, a
+        configuration emulated although it does not fit (``ignore_memory``), power over budget,
+        an unsettled thermal state."""
         out = [fallback_line(self.fallback_ops)] if self.fallback_ops else []
+        if not self.memory.fits:
+            out.append(
+                f"{self.memory.no_fit_text()}: a real module would fail to load it "
+                "(emulated anyway, --ignore-memory)"
+            )
         pw = self.power()
         mode = self.inputs.get("power_mode", "this")
         if not pw["within_budget"]:
@@ -125,14 +132,15 @@ class RunResult:
                 f"budget of {pw['budget']:.0f} W: a real module would cap its clocks"
             )
         settle = self.settle_s
-        if settle is not None and self.duration_s < settle:
+        if settle is not None and self.duration_s < settle and self.thermal_start != "steady":
             step_s = self.duration_s / max(self.metrics.steps, 1)
             need = math.ceil(settle / step_s) if step_s > 0 else 0
             out.append(
                 f"the run emulates {self.duration_s:.3g} s, short of the {settle:.0f} s the "
                 f"thermal model needs to approach steady state ({SETTLE_TIME_CONSTANTS:g} x "
                 f"its {self.thermal_tau_s:.0f} s heatsink time constant): temperature and "
-                f"throttling are not settled; run more --steps (about {need})"
+                f"throttling are not settled; start from the steady state with --thermal-start "
+                f"steady, or run more --steps (about {need})"
             )
         return out
 
@@ -148,6 +156,7 @@ class RunResult:
         total_s = m.latency.sum()
         layers = int(np.dot(self.route_counts, self.route_layers))
         out = {
+            "fits": self.memory.fits,
             "latency_ms": m.latency.summary(scale=1e3),
             "peak_memory_gb": self.memory.total_bytes / 1e9,
             "achieved_tflops": float(m.flops.sum() / total_s / 1e12) if total_s > 0 else 0.0,
@@ -244,3 +253,28 @@ class RunResult:
         rows += [("WARNING", w) for w in s["warnings"]]
         width = max(len(k) for k, _ in rows)
         return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
+
+
+@dataclass
+class NoFit:
+    """A configuration whose peak memory exceeds the module's usable DRAM: a real module fails
+    to load it, so nothing was emulated and there are no latency, power or energy figures."""
+
+    workload: str
+    memory: MemoryReport
+    inputs: dict = field(default_factory=dict)
+    breakdown: None = None  # nothing ran
+
+    def summary(self, samples: bool = False) -> dict:
+        """The contract's JSON object of a configuration that does not fit: ``fits`` false,
+        the memory decomposition, no latency fields (``samples``: there are none)."""
+        return {
+            "fits": False,
+            "does_not_fit": self.memory.no_fit_text(),
+            "peak_memory_gb": self.memory.total_bytes / 1e9,
+            "memory": self.memory.to_dict(),
+            "inputs": dict(self.inputs),
+        }
+
+    def table(self) -> str:
+        return self.memory.no_fit_text()

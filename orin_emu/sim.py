@@ -45,7 +45,7 @@ from orin_emu.memory import plan_memory
 from orin_emu.power import Activity, ThermalModel, check_thermal_options, module_power_w
 from orin_emu.pricing import ChunkPricer, PassKernels
 from orin_emu.profile import PowerMode, Profile
-from orin_emu.report import RunResult
+from orin_emu.report import NoFit, RunResult
 from orin_emu.runtime import NF4_KERNELS, Runtime, get_runtime
 from orin_emu.stats import StepMetrics, Timeline
 from orin_emu.workload import StepPlan, WorkloadOptions, build_plan, check_seed
@@ -80,10 +80,12 @@ class SimConfig:
     cooling: str | None = None
     clock_cap: float = 1.0
     thermal: bool = True
+    thermal_start: str | float = "cold"  # "cold", "steady" or a temperature in C (power.py)
     period_ms: float | None = None
     seed: int = 0
     jitter: float = JITTER_SIGMA
     burst_ms: float = BURST_MS
+    ignore_memory: bool = False  # emulate a configuration that does not fit in memory anyway
 
     def __post_init__(self) -> None:
         if isinstance(self.runtime, str):
@@ -102,7 +104,13 @@ class SimConfig:
             raise EmuError(f"--period-ms {self.period_ms}: must be in (0, 3600000]")
         if self.nf4_kernel not in NF4_KERNELS:
             raise EmuError(f"--nf4-kernel {self.nf4_kernel!r}: allowed: {', '.join(NF4_KERNELS)}")
-        check_thermal_options(self.profile, self.ambient_c, self.cooling, self.clock_cap)
+        check_thermal_options(
+            self.profile, self.ambient_c, self.cooling, self.clock_cap, self.thermal_start
+        )
+        if not self.thermal and self.thermal_start != "cold":
+            raise EmuError(
+                f"--thermal-start {self.thermal_start}: needs the thermal model (drop --no-thermal)"
+            )
         self.profile.mode(self.power_mode)  # unknown power mode: EmuError naming the allowed
         check_seed(self.seed)
 
@@ -283,13 +291,32 @@ class Simulator:
         self.rec = Recorder(samples)
 
     def _make_thermal(self) -> ThermalModel:
-        return ThermalModel(
+        thermal = ThermalModel(
             self.profile,
             self.mode,
             ambient_c=self.cfg.ambient_c,
             cooling=self.cfg.cooling,
             clock_cap=self.cfg.clock_cap,
         )
+        thermal.start(self.cfg.thermal_start, self._mean_power_w)
+        return thermal
+
+    def _mean_power_w(self, clock_mhz: float) -> float:
+        """Mean module power of the plan's steps at a GPU clock, as the governor integrates it:
+        each route weighted by the steps that take it, a step lasting at least the control
+        period, background bursts at their on-fraction (their slowdown left out)."""
+        plan, load = self.plan, self.cfg.cpu_load
+        base = (1 - load) * self.host.base_power_w(False, clock_mhz)
+        base += load * self.host.base_power_w(True, clock_mhz)
+        sync = self.runtime.sync_us * 1e-6 * self.pricer.cpu_scale
+        period = self.cfg.period_ms * 1e-3 if self.cfg.period_ms else 0.0
+        counts = np.bincount(plan.step_routes, minlength=len(plan.routes)).tolist()
+        wall = joules = 0.0
+        for route, n in zip(plan.routes, counts, strict=True):
+            units = [self.pricer.units(i, clock_mhz, 1.0) for i in route]
+            wall += n * max(sum(u.finish_s(1.0) + sync for u in units), period)
+            joules += n * sum(u.energy_j for u in units)
+        return base + joules / wall if wall > 0 else base
 
     def _cost(self, index: int) -> tuple[float, float, float]:
         """(GPU drain time, dynamic energy, FLOPs) of a chunk in the current state, cached."""
@@ -450,12 +477,18 @@ def emulate(
     inputs: dict | None = None,
     samples: bool = False,
     breakdown: bool = False,
-) -> RunResult:
+) -> RunResult | NoFit:
     """Run ``plan`` on ``model`` under ``cfg`` and collect the report (and a trace of the first
     ``trace_steps`` steps); ``samples`` keeps every step's latency (8 bytes a step) for
-    ``summary(samples=True)``; ``breakdown`` adds the kernels of one full-depth step."""
+    ``summary(samples=True)``; ``breakdown`` adds the kernels of one full-depth step.
+
+    A configuration whose peak memory exceeds the module's usable DRAM is not run (a real
+    module fails to load it): the result is a ``NoFit``, unless ``cfg.ignore_memory``."""
     if trace_out and not 1 <= trace_steps <= plan.steps:
         raise EmuError(f"--trace-steps {trace_steps}: must be in [1, --steps {plan.steps}]")
+    memory = plan_memory(model, plan, cfg.runtime, cfg.precision, cfg.nf4_kernel, cfg.profile)
+    if not (memory.fits or cfg.ignore_memory):
+        return NoFit(workload=plan.workload, memory=memory, inputs=dict(inputs or {}))
     sim = Simulator(model, plan, cfg, samples)
     rec = sim.run(detailed_steps=trace_steps if trace_out else 0)
     chunks = plan.chunks
@@ -466,7 +499,7 @@ def emulate(
         route_counts=np.bincount(plan.step_routes, minlength=len(plan.routes)),
         route_layers=plan.route_layers,
         exit_layers=plan.exit_layers,
-        memory=plan_memory(model, plan, cfg.runtime, cfg.precision, cfg.nf4_kernel, cfg.profile),
+        memory=memory,
         timeline=rec.timeline,
         prefill_tokens=sum(chunks[i].prefill_tokens for i in route0),
         decode_tokens=sum(chunks[i].decode_tokens for i in route0),
@@ -479,6 +512,7 @@ def emulate(
         throughput_unit=_throughput_unit(model, cfg),
         duration_s=sim.env.now,
         thermal_tau_s=sim.thermal.rc.time_constants_s[1] if sim.thermal else None,
+        thermal_start=cfg.thermal_start,
         breakdown=step_breakdown(sim.pricer, plan, sim.cap_mhz) if breakdown else None,
         depth_source=plan.meta.get("depth_source", ""),
     )
@@ -500,7 +534,7 @@ def run_workload(
     *,
     inputs: dict | None = None,
     **kwargs,
-) -> RunResult:
+) -> RunResult | NoFit:
     """Plan the named workload (with the runtime's per-token host cost) and emulate it;
     ``kwargs`` are :func:`emulate`'s (trace, samples, breakdown)."""
     plan = build_plan(workload, model, opts, token_us=cfg.runtime.token_us)

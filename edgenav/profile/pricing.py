@@ -102,6 +102,7 @@ def sim_config(emu: EmuSpec, seed: int):
         cooling=emu.cooling,
         clock_cap=emu.clock_cap,
         seed=seed,
+        ignore_memory=True,  # a study prices every cell; its memory.fits says which would load
     )
 
 

@@ -16,7 +16,9 @@ from orin_emu.hardware import KernelTable
 from orin_emu.power import (
     Activity,
     ThermalModel,
+    check_thermal_options,
     cpu_core_power_w,
+    gpu_dynamic_scales,
     gpu_voltage_frac,
     module_power_w,
 )
@@ -106,6 +108,29 @@ def test_sustained_overload_settles_at_an_intermediate_clock_near_the_trip():
     assert max(t for t, _ in log) < trip + 1 and not th.shutdown
 
 
+def test_steady_start_is_where_a_long_run_settles():
+    """--thermal-start steady: the fixed point power -> temperature -> clock is the step the
+    3-hour run above settles on, both nodes at that step's steady temperatures; a number is
+    both nodes at that temperature, the governor at the cap (old code: every run began cold)."""
+    mode, watts = _clock_power(AGX, "MAXN")
+    ladder = mode.gpu_clock_steps_mhz
+    th = ThermalModel(AGX, mode, ambient_c=50.0, cooling="passive")
+    expect = max(f for f in ladder if th.steady_state_c(watts[f]) <= AGX.thermal.trip_c)
+    th.start("steady", lambda f: watts[f])
+    assert th.clock_mhz == expect and th.throttled
+    assert th.temp_c == pytest.approx(th.steady_state_c(watts[expect]))
+    assert th.heatsink_c == pytest.approx(50.0 + watts[expect] * th.rc.r_ha)
+    before = (th.temp_c, th.heatsink_c)
+    th.step(600.0, watts[expect])  # ten minutes at that power: nothing moves
+    assert (th.temp_c, th.heatsink_c) == pytest.approx(before) and th.clock_mhz == expect
+    cool = ThermalModel(AGX, mode, ambient_c=25.0, cooling="fan")
+    cool.start("steady", lambda f: watts[f])  # below the trip at the cap: no throttling
+    assert cool.clock_mhz == ladder[-1] and cool.temp_c < AGX.thermal.trip_c
+    warm = ThermalModel(AGX, mode, ambient_c=25.0)
+    warm.start(70.0, lambda f: pytest.fail("a temperature start needs no power"))
+    assert (warm.temp_c, warm.heatsink_c, warm.clock_mhz) == (70.0, 70.0, ladder[-1])
+
+
 def test_rising_above_trip_steps_down_once_per_poll():
     th = ThermalModel(NX, SUPER)
     p = 40.0  # more than the heatsink sheds at 80 C: the junction keeps rising
@@ -179,6 +204,16 @@ def test_bad_thermal_options(kwargs, match):
         ThermalModel(NX, SUPER, **kwargs)
 
 
+@pytest.mark.parametrize(
+    ("start", "match"),
+    [("warm", "'warm': allowed: cold, steady or a temperature"), (20.0, "must be in \\[ambient 25"),
+     (105.0, "shutdown 105\\) C"), (float("nan"), "--thermal-start nan")],
+)  # fmt: skip
+def test_bad_thermal_start(start, match):
+    with pytest.raises(EmuError, match=match):
+        check_thermal_options(NX, None, None, 1.0, start)
+
+
 def test_passive_runs_hotter_than_fan():
     fan, passive = (
         ThermalModel(NX, SUPER, cooling="fan"),
@@ -187,12 +222,18 @@ def test_passive_runs_hotter_than_fan():
     assert passive.steady_state_c(20.0) > fan.steady_state_c(20.0)
 
 
-def test_voltage_is_linear_in_clock_across_the_ladder():
-    ladder = NX.gpu_clock_ladder_mhz
+def test_voltage_sits_at_the_floor_then_rises_linearly_to_the_top():
+    """DVFS floor: up to gpu_v_floor_mhz a lower clock saves no voltage (dynamic power linear
+    in f), above it V is linear in f to Vmax at the top (old: linear from the lowest step)."""
+    ladder, floor, vmin = NX.gpu_clock_ladder_mhz, NX.power.gpu_v_floor_mhz, NX.power.v_min_frac
+    assert ladder[0] < floor < ladder[-1]
     assert gpu_voltage_frac(NX, ladder[-1]) == 1.0
-    assert gpu_voltage_frac(NX, ladder[0]) == NX.power.v_min_frac
-    mid = (ladder[0] + ladder[-1]) / 2
-    assert gpu_voltage_frac(NX, mid) == pytest.approx((1 + NX.power.v_min_frac) / 2)
+    assert gpu_voltage_frac(NX, ladder[0]) == gpu_voltage_frac(NX, floor) == vmin
+    mid = (floor + ladder[-1]) / 2
+    assert gpu_voltage_frac(NX, mid) == pytest.approx((1 + vmin) / 2)
+    mode = NX.mode("25W")  # 408 MHz, below the floor: activity power proportional to the clock
+    low = [gpu_dynamic_scales(NX, mode, f)[1] for f in (306, 408)]
+    assert low[1] / low[0] == pytest.approx(408 / 306)
     assert cpu_core_power_w(NX, NX.cpu_max_mhz) == NX.power.cpu_core_active_w
     assert cpu_core_power_w(NX, 1497.6) < NX.power.cpu_core_active_w * 1497.6 / NX.cpu_max_mhz
 
