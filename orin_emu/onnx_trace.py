@@ -344,8 +344,13 @@ def infer_shapes(proto: onnx.ModelProto, label: str) -> tuple[onnx.ModelProto, d
 
 
 def _apply_known_shapes(proto: onnx.ModelProto, shapes: dict) -> bool:
-    """Shape the outputs of ops only their registry entry knows; True if any was added."""
+    """Shape the outputs of ops only their registry entry knows; True if any was added.
+
+    onnx may already have typed such an output with an unknown dimension (NonMaxSuppression's
+    int64 [?, 3]): that entry is replaced, keeping its type, as the first one is what onnx reads
+    when it infers the consumers (Gather of the selected indices) again."""
     added = False
+    infos = proto.graph.value_info
     for node in proto.graph.node:
         rule = ops.output_shape_rule(node.op_type, node.domain)
         if rule is None or node.output[0] in shapes or node.input[0] not in shapes:
@@ -353,7 +358,11 @@ def _apply_known_shapes(proto: onnx.ModelProto, shapes: dict) -> bool:
         a_shape, dtype = shapes[node.input[0]]
         attrs = {a.name: onnx.helper.get_attribute_value(a) for a in node.attribute}
         elem = next(k for k, v in _ONNX_DTYPES.items() if v == dtype)
-        proto.graph.value_info.append(
+        for i in reversed(range(len(infos))):
+            if infos[i].name == node.output[0]:
+                elem = infos[i].type.tensor_type.elem_type or elem
+                del infos[i]
+        infos.append(
             onnx.helper.make_tensor_value_info(node.output[0], elem, list(rule(a_shape, attrs)))
         )
         added = True

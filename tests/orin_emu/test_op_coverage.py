@@ -101,6 +101,26 @@ def test_resize_nms_and_qlinear_matmul_formulas():
     assert qmm.flops == 2 * 4 * 8 * 16 + 2 * 4 * 8  # GEMM + requantize per output
 
 
+def test_boxes_gathered_by_nms_selection_are_shaped():
+    """A detector's tail, NMS -> Gather of the box column -> Gather of the boxes, was refused
+    ("cannot resolve the shape"): onnx types NMS's output int64 [?, 3] itself, and the bound
+    added beside that entry (as float) was never read when the Gathers were inferred again."""
+    nodes = [
+        helper.make_node("NonMaxSuppression", ["boxes", "scores"], ["sel"]),
+        helper.make_node("Gather", ["sel", "col"], ["idx"], axis=1),
+        helper.make_node("Gather", ["flat", "idx"], ["kept"]),
+    ]
+    trace = trace_onnx(model(
+        nodes,
+        [("boxes", F32, [1, 100, 4]), ("scores", F32, [1, 1, 100]), ("flat", F32, [100, 4])],
+        [("kept", F32, [None, 4])],
+        [helper.make_tensor("col", TensorProto.INT64, [], [2])],
+    ))  # fmt: skip
+    sel, idx, kept = (n.outputs[0] for n in trace)
+    assert (sel.shape, idx.shape, kept.shape) == ((100, 3), (100,), (100, 4))
+    assert sel.dtype == "int64"  # index bytes, not float ones
+
+
 def test_embed_layer_norm_reads_only_the_gathered_rows():
     vocab, hidden, seq = 1000, 16, 4
     n = one(
