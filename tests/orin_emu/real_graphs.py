@@ -10,13 +10,16 @@ Each entry builds a model at two sizes: ``standard`` (the published configuratio
 input, batch 1: what benchmarks/bench_real_graphs.py prices) and ``small`` (fewer layers and
 channels, a small input, the same operator set: what tests/orin_emu/test_real_graphs.py
 traces). The vision and detection models come from transformers (ResNet, MobileNetV2,
-EfficientNet, ViT, DETR) and MobileNetV3-Large is defined here from its paper: torchvision's
-only wheels for torch 2.13 here are CUDA builds that do not load beside the CPU torch the
-project installs.
+EfficientNet, ViT, DETR); MobileNetV3-Large and RetinaNet (on the transformers ResNet-50) are
+defined here from their papers: torchvision's only wheels for torch 2.13 here are CUDA builds
+that do not load beside the CPU torch the project installs. Without torchvision there is no
+exportable ``nms`` either, so RetinaNet's is an autograd.Function whose ``symbolic`` emits
+onnx::NonMaxSuppression.
 """
 
 from __future__ import annotations
 
+import math
 import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -176,6 +179,139 @@ def _detr(size: str):
     return t.DetrForObjectDetection(cfg), _image(size, standard=800)
 
 
+# RetinaNet (Lin et al. 2017, "Focal Loss for Dense Object Detection"; torchvision's
+# retinanet_resnet50_fpn defaults): 3 scales x 3 aspect ratios per location on P3-P7, anchor
+# sizes 32-512, 4-conv towers, top 1000 per level, NMS IoU 0.5, 300 detections
+RETINA_LEVELS = (3, 4, 5, 6, 7)
+RETINA_SCALES = (1.0, 2 ** (1 / 3), 2 ** (2 / 3))
+RETINA_RATIOS = (0.5, 1.0, 2.0)
+RETINA_TOP_K, RETINA_IOU, RETINA_SCORE, RETINA_DETECTIONS = 1000, 0.5, 0.05, 300
+RETINA_SMALL_TOP_K = 20  # per level at the small size (its P3 has 16 x 16 x 9 x 8 candidates)
+RETINA_MAX_DWH = math.log(1000.0 / 16)  # torchvision's BoxCoder clamp on exp() of dw, dh
+
+
+def _retina_anchors(side: int):
+    """[sum H*W*A, 4] (x1, y1, x2, y2) anchors per level, location-major as the heads reshape."""
+    import torch
+
+    out = []
+    for level in RETINA_LEVELS:
+        stride = 2**level
+        n = -(-side // stride)
+        base = 4 * stride  # 32 at P3 ... 512 at P7
+        wh = torch.tensor([[base * s / r**0.5, base * s * r**0.5]
+                           for r in RETINA_RATIOS for s in RETINA_SCALES])  # fmt: skip
+        c = torch.arange(n, dtype=torch.float32) * stride
+        cy, cx = torch.meshgrid(c, c, indexing="ij")
+        ctr = torch.stack([cx, cy], -1).reshape(-1, 1, 2)
+        out.append(torch.cat([ctr - wh / 2, ctr + wh / 2], -1).reshape(-1, 4))
+    return out
+
+
+def _nms_function():
+    """onnx::NonMaxSuppression for the TorchScript exporter; its forward is the same greedy
+    NMS in torch (so the traced run yields what onnxruntime yields)."""
+    import torch
+
+    class NonMaxSuppression(torch.autograd.Function):
+        @staticmethod
+        def forward(ctx, boxes, scores, max_out: int, iou: float, score: float):
+            b, s = boxes[0], scores[0, 0]
+            order = torch.argsort(s, descending=True, stable=True)
+            order = order[s[order] > score]
+            keep = []
+            while order.numel() and len(keep) < max_out:
+                i, order = order[0], order[1:]
+                keep.append(i)
+                lt = torch.maximum(b[i, :2], b[order, :2])
+                rb = torch.minimum(b[i, 2:], b[order, 2:])
+                inter = (rb - lt).clamp(min=0).prod(-1)
+                area = (b[:, 2:] - b[:, :2]).prod(-1)
+                order = order[inter / (area[i] + area[order] - inter) <= iou]
+            kept = torch.stack(keep) if keep else torch.zeros(0, dtype=torch.long)
+            zeros = torch.zeros_like(kept)
+            return torch.stack([zeros, zeros, kept], -1)
+
+        @staticmethod
+        def symbolic(g, boxes, scores, max_out: int, iou: float, score: float):
+            def const(v, dtype):
+                return g.op("Constant", value_t=torch.tensor([v], dtype=dtype))
+
+            return g.op("NonMaxSuppression", boxes, scores, const(max_out, torch.long),
+                        const(iou, torch.float32), const(score, torch.float32))  # fmt: skip
+
+    return NonMaxSuppression
+
+
+def _retinanet(size: str):
+    """RetinaNet-ResNet-50-FPN with its inference post-processing in the graph: per level the
+    top-k (anchor, class) sigmoid scores, their boxes decoded against the anchors, then one
+    class-aware NMS over all levels (boxes offset by class, as torchvision's batched_nms)."""
+    import torch
+    import transformers as t
+    from torch import nn
+
+    small = size != "standard"
+    side, ch, classes = (128, 32, 8) if small else (800, 256, 80)
+    top_k = RETINA_SMALL_TOP_K if small else RETINA_TOP_K
+    anchors_per = len(RETINA_SCALES) * len(RETINA_RATIOS)
+    backbone = t.ResNetBackbone(t.ResNetConfig(
+        depths=[1, 1, 1, 1] if small else [3, 4, 6, 3],
+        out_features=["stage2", "stage3", "stage4"],  # C3, C4, C5
+    ))  # fmt: skip
+    nms = _nms_function()
+
+    def tower(out):
+        layers = [m for _ in range(4) for m in (nn.Conv2d(ch, ch, 3, padding=1), nn.ReLU())]
+        return nn.Sequential(*layers, nn.Conv2d(ch, anchors_per * out, 3, padding=1))
+
+    class RetinaNet(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.backbone = backbone
+            c3, c4, c5 = backbone.channels
+            self.lateral = nn.ModuleList(nn.Conv2d(c, ch, 1) for c in (c3, c4, c5))
+            self.smooth = nn.ModuleList(nn.Conv2d(ch, ch, 3, padding=1) for _ in range(3))
+            self.p6, self.p7 = nn.Conv2d(c5, ch, 3, 2, 1), nn.Conv2d(ch, ch, 3, 2, 1)
+            self.cls, self.box = tower(classes), tower(4)
+            for i, a in enumerate(_retina_anchors(side)):
+                self.register_buffer(f"anchors{i}", a)
+
+        def pyramid(self, x):
+            c3, c4, c5 = self.backbone(x).feature_maps
+            p5 = self.lateral[2](c5)
+            p4 = self.lateral[1](c4) + nn.functional.interpolate(p5, scale_factor=2.0)
+            p3 = self.lateral[0](c3) + nn.functional.interpolate(p4, scale_factor=2.0)
+            p6 = self.p6(c5)
+            feats = [s(p) for s, p in zip(self.smooth, (p3, p4, p5), strict=True)]
+            return [*feats, p6, self.p7(torch.relu(p6))]
+
+        def level(self, feat, anchors):
+            """Top-k (anchor, class) scores of one level and their decoded, clipped boxes."""
+            scores = self.cls(feat).permute(0, 2, 3, 1).reshape(-1).sigmoid()
+            deltas = self.box(feat).permute(0, 2, 3, 1).reshape(-1, 4)
+            scores, idx = scores.topk(min(top_k, scores.numel()))
+            anchor = torch.div(idx, classes, rounding_mode="floor")
+            a, d = anchors[anchor], deltas[anchor]
+            wh, ctr = a[:, 2:] - a[:, :2], (a[:, :2] + a[:, 2:]) / 2
+            ctr = ctr + d[:, :2] * wh
+            wh = wh * d[:, 2:].clamp(max=RETINA_MAX_DWH).exp()
+            boxes = torch.cat([ctr - wh / 2, ctr + wh / 2], -1).clamp(0, side)  # in the image
+            return boxes, scores, idx % classes
+
+        def forward(self, x):
+            feats = self.pyramid(x)
+            anchors = [getattr(self, f"anchors{i}") for i in range(len(feats))]
+            levels = [self.level(f, a) for f, a in zip(feats, anchors, strict=True)]
+            boxes, scores, labels = (torch.cat(parts) for parts in zip(*levels, strict=True))
+            shifted = boxes + (labels.to(boxes.dtype) * (boxes.max() + 1))[:, None]
+            picked = nms.apply(shifted[None], scores[None, None], RETINA_DETECTIONS,
+                               RETINA_IOU, RETINA_SCORE)[:, 2]  # fmt: skip
+            return boxes[picked], scores[picked], labels[picked]
+
+    return RetinaNet(), _image(size, standard=side, small=side)
+
+
 def _bert(size: str):
     import transformers as t
 
@@ -232,6 +368,7 @@ REAL_GRAPHS = (
     RealGraph("efficientnet-b0", _efficientnet_b0, "224x224"),
     RealGraph("vit-b-16", _vit_b16, "224x224"),
     RealGraph("detr-resnet-50", _detr, "800x800"),
+    RealGraph("retinanet", _retinanet, "800x800"),
     RealGraph("bert-base", _bert, "128 tokens", dynamo=True),
     RealGraph("whisper-base-encoder", _whisper_encoder, "30 s (3000 mel frames)"),
     RealGraph("gpt2", _gpt2, "128 tokens", dynamo=True),
