@@ -121,6 +121,21 @@ def test_boxes_gathered_by_nms_selection_are_shaped():
     assert sel.dtype == "int64"  # index bytes, not float ones
 
 
+def test_roi_align_samples_each_bin_and_reads_only_what_it_samples():
+    """A two-stage detector's ROI head (Faster R-CNN's box head): ratio^2 bilinear samples per
+    output bin, and X is read only where sampled (4 taps a sample) when that is less than X."""
+    n = one(
+        helper.make_node("RoiAlign", ["x", "rois", "bi"], ["y"], output_height=7,
+                         output_width=7, sampling_ratio=2),
+        [("x", F32, [1, 8, 64, 64]), ("rois", F32, [4, 4]), ("bi", TensorProto.INT64, [4])],
+        [("y", F32, [4, 8, 7, 7])],
+    )  # fmt: skip
+    samples = 4 * 8 * 7 * 7 * 2 * 2
+    assert n.kind == "pool" and n.flops == (8 + 1) * samples  # 4 taps a MAC, then the mean
+    assert n.outputs[0].shape == (4, 8, 7, 7)
+    assert n.inputs[0].nbytes == samples * 4 * 4 < 8 * 64 * 64 * 4  # 4 fp32 taps a sample
+
+
 def test_embed_layer_norm_reads_only_the_gathered_rows():
     vocab, hidden, seq = 1000, 16, 4
     n = one(
