@@ -97,22 +97,6 @@ def export(folder: Path) -> tuple[Path, Path]:
     return fp32, qdq
 
 
-def register_missing_pools() -> None:
-    """Price MaxPool/GlobalAveragePool where this orin_emu has no cost function for them yet
-    (ops.register is the documented extension point; an entry already there wins)."""
-    import math
-
-    from orin_emu import ops
-
-    def pool(node: ops.NodeView) -> ops.Cost:
-        window = math.prod(node.attrs.get("kernel_shape", node.inp(0).shape[2:]))
-        return ops.Cost("reduce", float(window * ops.numel(node.out())))
-
-    for op in ("MaxPool", "GlobalAveragePool"):
-        if ("", op) not in ops.REGISTRY:
-            ops.register(op)(pool)
-
-
 def emulate_ms(path: Path, precision: str | None, graph: bool = True) -> tuple[float, int]:
     """(p50 latency in ms, kernels launched) of one batch-1 forward on the TensorRT runtime
     (``graph=False``: the same engine enqueued kernel by kernel, without CUDA-graph replay)."""
@@ -132,7 +116,6 @@ def emulate_ms(path: Path, precision: str | None, graph: bool = True) -> tuple[f
 
 
 def main() -> None:
-    register_missing_pools()
     with tempfile.TemporaryDirectory() as tmp:
         fp32, qdq = export(Path(tmp))
         rows = [

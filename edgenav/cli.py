@@ -20,6 +20,8 @@ import os
 import signal
 import sys
 import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 from edgenav.errors import EdgeNavError, EdgeNavWarning
 from orin_emu.errors import EmuError, EmuWarning
@@ -105,22 +107,30 @@ def _describe(err: Exception) -> str:
     return str(err)
 
 
-def _show_debug() -> None:
-    """--debug: the ``edgenav`` logger's DEBUG records on stderr (once per process)."""
+@contextmanager
+def _show_debug(on: bool) -> Iterator[None]:
+    """--debug: the ``edgenav`` logger's DEBUG records on stderr while this command runs (the
+    handler leaves with it: a caller's later stderr, e.g. pytest's capture, is not this one)."""
+    if not on:
+        yield
+        return
     log = logging.getLogger("edgenav")
-    if not log.handlers:
-        handler = logging.StreamHandler(sys.stderr)
-        handler.setFormatter(logging.Formatter("edgenav: debug: %(message)s"))
-        log.addHandler(handler)
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("edgenav: debug: %(message)s"))
+    level = log.level
+    log.addHandler(handler)
     log.setLevel(logging.DEBUG)
+    try:
+        yield
+    finally:
+        log.removeHandler(handler)
+        log.setLevel(level)
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     debug = "--debug" in argv
-    if debug:
-        _show_debug()
-    with warnings.catch_warnings():
+    with _show_debug(debug), warnings.catch_warnings():
         warnings.showwarning = _show_warning
         try:
             args = build_parser(argv).parse_args(argv)

@@ -169,3 +169,17 @@ def test_stdout_errors_are_one_line_and_a_closed_pipe_is_quiet(data):
     child.stdout.close()  # the reader goes away before the first byte, like `| head -c 0`
     _, err = child.communicate(timeout=300)
     assert child.returncode == 141 and err == b""
+
+
+def test_debug_logging_leaves_with_the_command(capsys):
+    """--debug's handler wrote to the stderr of the command that set it, for the whole process:
+    a later log record (another test, another caller) hit a closed stream."""
+    import logging
+
+    from edgenav.cli import main
+
+    log = logging.getLogger("edgenav")
+    before = list(log.handlers)
+    with pytest.raises(SystemExit):
+        main(["--debug", "--version"])
+    assert log.handlers == before and capsys.readouterr().out.startswith("edgenav ")
