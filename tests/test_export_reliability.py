@@ -224,12 +224,9 @@ def test_under_debug_the_bitsandbytes_line_is_said_once(capsys, caplog):
     from edgenav.cli import _show_debug
     from edgenav.quant.bnb_notice import BNB_LOGGER, HARMLESS
 
-    _show_debug()
-    try:
+    with _show_debug(True):
         logging.getLogger(BNB_LOGGER).warning("%s: offline. Please make sure ...", HARMLESS)
         logging.getLogger(BNB_LOGGER).warning("something else")
-    finally:
-        logging.getLogger("edgenav").setLevel(logging.NOTSET)
     lines = capsys.readouterr().err.splitlines()
     assert [x.split(" because")[0] for x in lines] == [
         "edgenav: debug: bitsandbytes uses its plain CPU 4-bit kernel (same results)"

@@ -123,9 +123,19 @@ def test_a_fresh_lam_is_not_the_trained_one(tiny):
     assert not torch.equal(fresh.final_head.fc2.weight, lam.final_head.fc2.weight)
 
 
-def test_exit_mix_counts_where_each_exit_variant_leaves(tiny, tmp_path):
+def test_exit_mix_counts_where_each_exit_variant_leaves(tiny, tmp_path, monkeypatch):
     """measure_exit_mix: per exit variant, the share of val steps leaving at each exit layer,
     from the variant's own policy (a gate that always passes leaves at the first head)."""
+    import dataclasses
+
+    import edgenav.model.evaluate as evaluate_module
+
+    config = evaluate_module.env_config
+    monkeypatch.setattr(
+        evaluate_module,
+        "env_config",
+        lambda *a: dataclasses.replace(config(*a), max_episode_steps=40),
+    )  # fmt: skip  (episodes of 40 steps: seconds)
     from edgenav.model.exits import MAX_ENTROPY
     from edgenav.model.policies import EntropyExit
     from edgenav.train.calibrate import measure_exit_mix
@@ -143,8 +153,8 @@ def test_exit_mix_counts_where_each_exit_variant_leaves(tiny, tmp_path):
 
     pipe = Pipeline(plan(), tmp_path / "out", tmp_path / "work")
     val = pipe._benchmark("val")
-    mix = measure_exit_mix(Trained(), val, val.episodes[:2], num_envs=2)
+    mix = measure_exit_mix(Trained(), val, val.episodes[:1], num_envs=1)
     assert set(mix) == {"deer-vla", "edgenav-qe", "only-dee"}
     assert mix["edgenav-qe"]["probs"] == [1.0, 0.0, 0.0]
     assert mix["deer-vla"]["probs"] == [0.0, 0.0, 0.0]
-    assert "2 val episodes" in mix["edgenav-qe"]["source"]
+    assert "1 val episodes" in mix["edgenav-qe"]["source"]
